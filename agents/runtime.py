@@ -2,8 +2,14 @@
 
 Each hosted agent keeps its own keys, configuration, :class:`~bipform.agents.laws.AgentController`
 and :class:`~bipform.agents.wire.Verifier`; the process shares one session and one worker
-thread (the thread calling :meth:`PeerProcess.run`). Zenoh callbacks only push
-``(tag, slot, bytes)`` onto a queue; every computation and every put happens in the worker.
+thread (the thread calling :meth:`PeerProcess.run`). Until the run starts, Zenoh callbacks
+only push ``(tag, slot, bytes)`` onto a queue and every computation and every put happens
+in the worker. Once it has started (and unless fault injection or a link timeout needs the
+worker's timers), MEAS and ETA messages are handled in the Zenoh callback that delivers them
+("direct" mode: no thread hand-off on the step path, the measured cost of a lock-step round
+on a 2-core host); the worker then only handles CONTROL, liveliness, signals and failures.
+One lock serialises both, so the state machine below sees one message at a time, in the
+order each link delivered them.
 
 Join (per process)
     1. open the session; subscribe to the control key and to the orchestrator's liveliness
@@ -67,7 +73,16 @@ import zenoh
 from .errors import BipformError, PeerError, ProtocolError
 from .keys import RunKeys
 from .laws import AgentConfig, AgentController
-from .wire import FLAG_REPEAT, VERSION, Kind, Signer, Verifier, check_version
+from .wire import (
+    FLAG_REPEAT,
+    VERSION,
+    FloatEncoder,
+    FloatStream,
+    Kind,
+    Signer,
+    Verifier,
+    check_version,
+)
 
 __all__ = [
     "PeerProcess",
@@ -94,6 +109,7 @@ _EV_ALIVE = 4
 _EV_SIGNAL = 5
 _EV_REPLY = 6
 _EV_REPLY_DONE = 7
+_EV_FAILED = 8  # direct mode: the callback's controller failed (self._failure holds it)
 
 _LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
 
@@ -493,6 +509,11 @@ class _Hosted:
     expired: set[int] = field(default_factory=set)  # hold-last links past their timeout at k
     last: dict[int, tuple[int, np.ndarray]] = field(default_factory=dict)  # hold-last: k', eta_j
     held: dict[int, list[tuple[int, int]]] = field(default_factory=dict)  # j -> [(k, k')]
+    # the step path's encoders and checkers (agents/wire.py FloatEncoder / FloatStream)
+    eta_in: dict[int, FloatStream] = field(default_factory=dict)
+    meas_in: FloatStream | None = None
+    u_out: FloatEncoder | None = None
+    eta_out: FloatEncoder | None = None
 
     @property
     def i(self) -> int:
@@ -565,6 +586,13 @@ class PeerProcess:
         self._stop_at = None if inject is None else inject.stop
         self._stopped: dict[str, Any] = {}
         self._timed = False  # some hosted agent has a link timeout
+        # direct mode (module docstring): MEAS / ETA handled in the Zenoh callback
+        self._lock = threading.Lock()
+        self._direct = False
+        self._direct_from: int | None = None  # the step at which direct mode began
+        self._closing = False
+        self._failure: BaseException | None = None
+        self._main_events: deque[tuple[int, int, bytes]] = deque()
 
     @property
     def name(self) -> str:
@@ -596,6 +624,9 @@ class PeerProcess:
             self._shutdown()
 
     def _shutdown(self) -> None:
+        with self._lock:
+            self._closing = True  # late callbacks drop their message
+            self._direct = False
         if self._injector is not None:
             self._injector.close(1.0)  # what is still delayed goes out first
         for obj in reversed(self._keep):
@@ -738,6 +769,13 @@ class PeerProcess:
                 timeouts={j: (p, t) for j, p, t in cfg.link_policy if j in cfg.neighbours},
             )
             self._timed = self._timed or bool(hosted.timeouts)
+            v = hosted.verifier
+            hosted.eta_in = {j: v.float_stream(Kind.ETA, j, j, h) for j in cfg.neighbours}
+            n_usual = hosted.n_meas_state if cfg.law == "state" else hosted.n_meas_output
+            hosted.meas_in = v.float_stream(Kind.MEAS, 0, cfg.i, n_usual, n_floats=hosted.n_meas)
+            n_x = 0 if cfg.xhat0 is None else int(cfg.xhat0.shape[0])
+            hosted.u_out = self.signer.float_stream(Kind.U, cfg.i, cfg.i, cfg.m + h + n_x)
+            hosted.eta_out = self.signer.float_stream(Kind.ETA, cfg.i, cfg.i, h)
             self._keep += [hosted.pub_eta, hosted.pub_u]
             if self._injector is not None:
                 hosted.pub_u = InjectedPublisher(hosted.pub_u, self.keys.u(cfg.i), self._injector)
@@ -748,7 +786,7 @@ class PeerProcess:
             self._keep.append(
                 s.declare_subscriber(
                     self.keys.meas(hosted.i),
-                    _callback(self._q, _EV_MEAS, slot),
+                    self._data_callback(_EV_MEAS, slot),
                     allowed_origin=zenoh.Locality.REMOTE,
                 )
             )
@@ -756,15 +794,72 @@ class PeerProcess:
             self._keep.append(
                 s.declare_subscriber(
                     self.keys.eta(j),
-                    _callback(self._q, _EV_ETA, j),
+                    self._data_callback(_EV_ETA, j),
                     allowed_origin=zenoh.Locality.REMOTE,
                 )
             )
         for hosted in self._hosted:
             self._keep.append(s.liveliness().declare_token(self.keys.alive_agent(hosted.i)))
 
+    def _data_callback(self, tag: int, slot: int) -> zenoh.handlers.Callback:
+        """MEAS / ETA delivery: onto the queue, or (direct mode) handled right here."""
+        put = self._q.put
+        lock = self._lock
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            data = sample.payload.to_bytes()
+            with lock:
+                if self._direct:
+                    self._handle_direct(tag, slot, data)
+                elif not self._closing:
+                    put((tag, slot, data))
+
+        return zenoh.handlers.Callback(on_sample, indirect=False)
+
+    def _handle_direct(self, tag: int, slot: int, data: bytes) -> None:
+        """One MEAS / ETA in the callback (lock held), then what it released in-process."""
+        try:
+            self._on_data(tag, slot, data)
+            pending = self._pending
+            while pending:
+                self._on_data(*pending.popleft())
+        except BaseException as exc:  # noqa: BLE001 - the worker re-raises it
+            self._direct = False
+            self._pending.clear()
+            self._failure = exc
+            self._q.put((_EV_FAILED, 0, b""))
+
+    def _may_go_direct(self) -> bool:
+        return (
+            self._started
+            and not self._direct
+            and self._injector is None
+            and self._stop_at is None
+            and not self._timed
+            and self._failure is None
+        )
+
+    def _go_direct(self) -> None:
+        """Switch to direct mode (lock held): what is queued is handled first, in order; the
+        worker's own events (CONTROL, liveliness, signals) wait in ``_main_events``."""
+        while True:
+            try:
+                ev = self._q.get_nowait()
+            except queue.Empty:
+                break
+            if ev[0] in (_EV_ETA, _EV_MEAS):
+                self._on_data(*ev)
+            else:
+                self._main_events.append(ev)
+            while self._pending:
+                self._on_data(*self._pending.popleft())
+        self._direct = True
+        self._direct_from = min(h.ctl.k for h in self._hosted)
+
     # -- main loop ---------------------------------------------------------------------------
     def _get(self, deadline: float | None) -> tuple[int, int, bytes] | None:
+        if self._main_events:
+            return self._main_events.popleft()
         if self._pending:
             return self._pending.popleft()
         try:
@@ -799,25 +894,40 @@ class PeerProcess:
                 ev = self._get(None)
                 assert ev is not None
             tag, val, data = ev
-            if tag == _EV_ETA:
-                for slot in self._eta_subs.get(val, ()):
-                    self._on_eta(self._hosted[slot], val, data)
-            elif tag == _EV_MEAS:
-                self._on_meas(self._hosted[val], data)
-            elif tag == _EV_CTL:
-                status = self._on_control(data)
-                if status is not None:
-                    return status
-            elif tag == _EV_ALIVE:
-                if val == 0:
-                    self.exit_reason = (
-                        f"orchestrator of run {self.keys.run_id} left (liveliness token lost) "
-                        f"at step {self._step_text()}"
-                    )
-                    self._log(f"error: bipform {self.name}: {self.exit_reason}")
-                    return EXIT_ERROR
-            elif tag == _EV_SIGNAL:
-                raise _Interrupted(val)
+            with self._lock:
+                status = self._on_event(tag, val, data)
+                if status is None and self._may_go_direct():
+                    self._go_direct()
+            if status is not None:
+                return status
+
+    def _on_data(self, tag: int, val: int, data: bytes) -> None:
+        if tag == _EV_ETA:
+            for slot in self._eta_subs.get(val, ()):
+                self._on_eta(self._hosted[slot], val, data)
+        else:
+            self._on_meas(self._hosted[val], data)
+
+    def _on_event(self, tag: int, val: int, data: bytes) -> int | None:
+        """One event of the worker (lock held); an exit status ends the loop."""
+        if tag == _EV_ETA or tag == _EV_MEAS:
+            self._on_data(tag, val, data)
+        elif tag == _EV_CTL:
+            return self._on_control(data)
+        elif tag == _EV_ALIVE:
+            if val == 0:
+                self.exit_reason = (
+                    f"orchestrator of run {self.keys.run_id} left (liveliness token lost) "
+                    f"at step {self._step_text()}"
+                )
+                self._log(f"error: bipform {self.name}: {self.exit_reason}")
+                return EXIT_ERROR
+        elif tag == _EV_SIGNAL:
+            raise _Interrupted(val)
+        elif tag == _EV_FAILED:
+            assert self._failure is not None
+            raise self._failure
+        return None
 
     def _step_text(self) -> str:
         ks = sorted({h.ctl.k for h in self._hosted})
@@ -891,6 +1001,8 @@ class PeerProcess:
         inject = self.inject_counts()
         if inject:
             obj["inject"] = inject
+        if self._direct_from is not None:
+            obj["direct_from"] = self._direct_from
         first.pub_u.put(self.signer.json(Kind.STATS, first.i, first.i, seq, obj))
 
     def inject_counts(self) -> dict[str, Any]:
@@ -904,7 +1016,10 @@ class PeerProcess:
         return out
 
     def _publish_eta(self, h: _Hosted, k: int, eta: np.ndarray, flags: int = 0) -> None:
-        data = self.signer.floats(Kind.ETA, h.i, h.i, k, eta, flags=flags)
+        if flags or h.eta_out is None:
+            data = self.signer.floats(Kind.ETA, h.i, h.i, k, eta, flags=flags)
+        else:
+            data = h.eta_out.encode(k, eta)
         if self._injector is not None:
             pub, local = h.pub_eta, h.i in self._eta_subs
             put = self._q.put
@@ -922,32 +1037,28 @@ class PeerProcess:
 
     def _on_eta(self, h: _Hosted, j: int, data: bytes) -> None:
         k0 = h.ctl.k
-        msg = h.verifier.verify(
-            data, kinds=Kind.ETA, sender=j, subject=j, min_k=k0, max_k=k0 + 2, n_floats=h.h
-        )
-        if msg is None:
+        got = h.eta_in[j].verify(data, k0, k0 + 2)
+        if got is None:
             return
-        h.etas.setdefault(msg.k, {})[j] = msg.values  # type: ignore[assignment]
-        if msg.k == 0 and not self._started:
+        k, values = got
+        etas = h.etas.get(k)
+        if etas is None:
+            h.etas[k] = {j: values}
+        else:
+            etas[j] = values
+        if k == 0 and not self._started:
             self._maybe_ready(h)
         self._advance(h)
 
     def _on_meas(self, h: _Hosted, data: bytes) -> None:
         k0 = h.ctl.k
-        msg = h.verifier.verify(
-            data,
-            kinds=Kind.MEAS,
-            sender=0,
-            subject=h.i,
-            min_k=k0,
-            max_k=k0 + 1,
-            n_floats=h.n_meas,
-        )
-        if msg is None:
+        assert h.meas_in is not None
+        got = h.meas_in.verify(data, k0, k0 + 1)
+        if got is None:
             return
         self._started = True  # the first measurement also ends the join
-        assert msg.values is not None
-        h.meas[msg.k] = msg.values if msg.values.size else None
+        k, values = got
+        h.meas[k] = values if values.size else None
         self._advance(h)
 
     def _advance(self, h: _Hosted) -> None:
@@ -962,7 +1073,8 @@ class PeerProcess:
                     u = ctl.control(k, meas)
                 except Exception as exc:
                     self._fail(h, k, exc)
-                h.pub_u.put(self.signer.floats(Kind.U, h.i, h.i, k, u, ctl.eta, ctl.xhat))
+                assert h.u_out is not None
+                h.pub_u.put(h.u_out.encode(k, u, ctl.eta, ctl.xhat))
                 h.u_sent = True
                 if h.timeouts:
                     h.wait_since = time.monotonic()  # the link timers of step k start

@@ -142,6 +142,7 @@ import hmac
 import json
 import math
 import struct
+import sys
 from collections.abc import Callable
 from enum import IntEnum
 from typing import Any, NamedTuple
@@ -229,6 +230,10 @@ _HEADER_UNPACK = _HEADER.unpack_from
 _hmac_digest = hmac.digest
 _compare_digest = hmac.compare_digest
 _isfinite = np.isfinite
+_K_PACK = struct.Struct("<Q").pack
+_K_UNPACK = struct.Struct("<Q").unpack_from
+_L_PACK = struct.Struct("<I").pack
+_LITTLE = sys.byteorder == "little"  # ndarray.tobytes() is then already "<f8"
 
 
 def run_key(secret: bytes, run_id: str) -> bytes:
@@ -340,6 +345,47 @@ class Signer:
         payload = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
         return self.encode(kind, sender, subject, k, payload, flags=flags)
 
+    def float_stream(self, kind: Kind, sender: int, subject: int, n: int) -> FloatEncoder:
+        """The step-path encoder of one float stream with ``n`` values per message."""
+        return FloatEncoder(self, kind, sender, subject, n)
+
+
+class FloatEncoder:
+    """Builds the float messages of one stream ``(kind, sender, subject)`` with ``n`` values,
+    flags 0: the same bytes as :meth:`Signer.floats`, with the fixed header fields packed once
+    (the per-step cost on the lock-step path is one join and one HMAC)."""
+
+    __slots__ = ("_signer", "_kind", "_sender", "_subject", "_n", "_prefix", "_suffix", "_key")
+
+    def __init__(self, signer: Signer, kind: Kind, sender: int, subject: int, n: int) -> None:
+        self._signer = signer
+        self._kind, self._sender, self._subject, self._n = kind, sender, subject, n
+        head = _HEADER.pack(MAGIC, VERSION, int(kind), 0, sender, subject, 0, signer._tag, 8 * n)
+        self._prefix = head[:16]
+        self._suffix = head[24:]
+        self._key = signer._key
+
+    def encode(self, k: int, *arrays: np.ndarray | None) -> bytes:
+        """The message of step ``k``; ``arrays`` (float64, None skipped) hold ``n`` values."""
+        if not _LITTLE:  # pragma: no cover - big-endian hosts take the general path
+            return self._signer.floats(self._kind, self._sender, self._subject, k, *arrays)
+        parts = [self._prefix, _K_PACK(k), self._suffix]
+        size = 0
+        for a in arrays:
+            if a is not None:
+                if a.dtype != np.float64:
+                    a = a.astype(np.float64)
+                b = a.tobytes()
+                size += len(b)
+                parts.append(b)
+        if size != 8 * self._n:
+            raise ValueError(
+                f"{self._kind.name} message of {self._sender}: expected {self._n} values, "
+                f"got {size // 8}"
+            )
+        body = b"".join(parts)
+        return body + _hmac_digest(self._key, body, "sha256")
+
 
 class Verifier:
     """Checks messages of one run for one receiver and counts what it drops (module docstring)."""
@@ -440,12 +486,120 @@ class Verifier:
         self.accepted += 1
         return Message(_KINDS[kind], snd, sub, k, flags, data[HEADER_SIZE:end], values, obj)
 
+    def float_stream(
+        self,
+        kind: Kind,
+        sender: int,
+        subject: int,
+        n: int,
+        *,
+        n_floats: int | Callable[[int], int] | None = None,
+    ) -> FloatStream:
+        """The step-path checker of one float stream whose messages usually hold ``n`` values
+        (``n_floats``: what :meth:`verify` is given for the others; default ``n``)."""
+        return FloatStream(self, kind, sender, subject, n, n if n_floats is None else n_floats)
+
     def _repeat_or(self, reason: str, flags: int) -> Message | None:
         if flags & FLAG_REPEAT:
             self.repeats += 1
             self.last_reason = "repeat"
             return None
         return self._reject(reason)
+
+
+class FloatStream:
+    """:meth:`Verifier.verify` for one float stream ``(kind, sender, subject)``, fast when
+    the message is the usual one (flags 0, ``n`` values): then one slice comparison stands
+    for the magic, version, kind, flags, sender and subject checks and one for the run tag
+    and the length. Any other message takes :meth:`Verifier.verify` itself, so verdicts,
+    reasons and counts are exactly the same."""
+
+    __slots__ = (
+        "_v",
+        "_kind",
+        "_sender",
+        "_subject",
+        "_nf",
+        "_stream",
+        "_prefix",
+        "_suffix",
+        "_size",
+        "_end",
+        "_n",
+        "_zero",
+        "_key",
+        "_last",
+    )
+
+    def __init__(
+        self,
+        verifier: Verifier,
+        kind: Kind,
+        sender: int,
+        subject: int,
+        n: int,
+        n_floats: int | Callable[[int], int],
+    ) -> None:
+        self._v = verifier
+        self._kind, self._sender, self._subject, self._nf = kind, sender, subject, n_floats
+        self._stream = (int(kind), sender, subject)
+        head = _HEADER.pack(MAGIC, VERSION, int(kind), 0, sender, subject, 0, verifier._tag, 8 * n)
+        self._prefix = head[:16]
+        self._suffix = head[24:]
+        self._n = n
+        self._end = HEADER_SIZE + 8 * n
+        self._size = self._end + TAG_SIZE
+        self._zero = np.zeros(n)
+        self._key = verifier._key
+        self._last = verifier._last
+
+    def verify(
+        self, data: bytes, min_k: int | None = None, max_k: int | None = None
+    ) -> tuple[int, np.ndarray] | None:
+        """``(k, values)`` of the verified message, or None (dropped and counted)."""
+        v = self._v
+        if (
+            len(data) != self._size
+            or data[:16] != self._prefix
+            or data[24:HEADER_SIZE] != self._suffix
+            or not _LITTLE
+        ):
+            msg = v.verify(
+                data,
+                kinds=self._kind,
+                sender=self._sender,
+                subject=self._subject,
+                min_k=min_k,
+                max_k=max_k,
+                n_floats=self._nf,
+            )
+            return None if msg is None else (msg.k, msg.values)  # type: ignore[return-value]
+        v.last_reason = None
+        end = self._end
+        if not _compare_digest(_hmac_digest(self._key, data[:end], "sha256"), data[end:]):
+            v._reject("bad_mac")
+            return None
+        if self._n:
+            values = np.frombuffer(data, "<f8", self._n, HEADER_SIZE)
+            if not _isfinite(values).all():
+                v._reject("malformed")
+                return None
+        else:
+            values = self._zero
+        k = _K_UNPACK(data, 16)[0]
+        if max_k is not None and k > max_k:
+            v._reject("future")
+            return None
+        last = self._last.get(self._stream)
+        if (min_k is not None and k < min_k) or (last is not None and k < last):
+            v._reject("stale")
+            return None
+        if last == k:
+            v._reject("duplicate")
+            return None
+        self._last[self._stream] = k
+        v.accepted += 1
+        return k, values
 
 
 def _no_constant(name: str) -> float:

@@ -10,8 +10,11 @@ control BLOCK, and the same message pattern and sizes per step k:
     agent i -> orchestrator : u_i(k) | eta_i(k)  (6 floats)
     agent j -> agent i      : eta_j(k+1) for every signed link j -> i (4 floats)
 
-``bare``: 8-byte step number + float64 payload, no header, no MAC, no control law (agents
-echo fixed arrays), no plant, no log. ``transport``: ``ZenohTransport.exchange`` with the
+``bare``: 8-byte step number + float64 payload + zero padding to the size of the signed
+message (header and MAC), no MAC computed or checked, no control law (agents echo fixed
+arrays), no plant, no log; the same threading as the real rows (agents handle MEAS / ETA in
+the Zenoh callback once the run started; the orchestrator is woken once per step, when every
+U is in). ``transport``: ``ZenohTransport.exchange`` with the
 real agent runtime (signed, verified messages, the control law), fed fixed r and x (no
 plant, no log). Each repetition starts fresh processes, runs ``--warmup`` steps, then
 times ``--steps`` steps; the rows' repetitions are interleaved and each row reports its median
@@ -28,6 +31,7 @@ import statistics
 import struct
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -35,6 +39,9 @@ from typing import Any
 import numpy as np
 
 _K = struct.Struct("<Q")
+#: what a signed message has beyond the step number and the floats (36 B header - 8 + 32 B
+#: MAC): the bare messages carry it as zeros, so both rows move the same bytes
+_PAD = bytes(36 - 8 + 32)
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = ROOT / "specs" / "paper_example.toml"
 
@@ -49,7 +56,9 @@ def _zenoh_config(listen, connect):
 def bare_agent(
     run: str, ids: list[int], links: dict[int, list[int]], connect: str, sizes: tuple[int, int, int]
 ) -> int:
-    """Bare agents: same keys and message pattern as the runtime, no MAC, no arithmetic."""
+    """Bare agents: same keys, message pattern and message sizes as the runtime, the same
+    threading (a worker thread for the join, then MEAS / ETA handled in the Zenoh callback,
+    one lock), no MAC, no arithmetic."""
     import zenoh
     from bipform.agents.keys import RunKeys
 
@@ -59,12 +68,8 @@ def bare_agent(
     s = zenoh.open(_zenoh_config(["tcp/127.0.0.1:0"], [connect]))
     block = zenoh.CongestionControl.BLOCK
     keep: list[Any] = []
-
-    def cb(tag, val):
-        def on(sample, put=q.put):
-            put((tag, val, sample.payload.to_bytes()))
-
-        return zenoh.handlers.Callback(on, indirect=False)
+    lock = threading.Lock()
+    direct = [False]
 
     local = set(ids)
     need = {i: set(links[i]) for i in ids}
@@ -72,6 +77,61 @@ def bare_agent(
     for i in ids:
         for j in links[i]:
             subs_of.setdefault(j, []).append(i)
+    eta_pad = np.arange(h, dtype="<f8").tobytes() + _PAD
+    u_pad = np.arange(n_u + h, dtype="<f8").tobytes() + _PAD
+    step = dict.fromkeys(ids, 0)
+    u_sent = dict.fromkeys(ids, False)
+    meas: dict[int, set[int]] = {i: set() for i in ids}
+    etas: dict[tuple[int, int], set[int]] = {}
+    pending: list[tuple[str, int, bytes]] = []
+
+    def publish_eta(i: int, k: int) -> None:
+        data = _K.pack(k) + eta_pad
+        pub_eta[i].put(data)
+        if i in subs_of:
+            pending.append(("eta", i, data))
+
+    def advance(i: int) -> None:
+        while True:
+            k = step[i]
+            if not u_sent[i]:
+                if k not in meas[i]:
+                    return
+                meas[i].discard(k)
+                pub_u[i].put(_K.pack(k) + u_pad)
+                u_sent[i] = True
+            have = etas.get((i, k), set())
+            if not need[i] <= have:
+                return
+            etas.pop((i, k), None)
+            u_sent[i] = False
+            step[i] = k + 1
+            publish_eta(i, k + 1)
+
+    def handle(tag: str, val: int, data: bytes) -> None:
+        if tag == "meas":
+            meas[val].add(_K.unpack_from(data)[0])
+            advance(val)
+        else:
+            k = _K.unpack_from(data)[0]
+            for i in subs_of.get(val, ()):
+                if k >= step[i]:
+                    etas.setdefault((i, k), set()).add(val)
+                    advance(i)
+        while pending:
+            handle(*pending.pop())
+
+    def cb(tag: str, val: int) -> zenoh.handlers.Callback:
+        def on(sample: zenoh.Sample, put=q.put) -> None:
+            data = sample.payload.to_bytes()
+            with lock:
+                if direct[0] and tag != "ctl":
+                    handle(tag, val, data)
+                    return
+            put((tag, val, data))
+
+        return zenoh.handlers.Callback(on, indirect=False)
+
     pub_eta = {
         i: s.declare_publisher(
             keys.eta(i), congestion_control=block, allowed_destination=zenoh.Locality.REMOTE
@@ -87,72 +147,42 @@ def bare_agent(
         keep.append(s.declare_subscriber(keys.eta(j), cb("eta", j)))
     keep.append(s.liveliness().declare_token(keys.alive_agent(ids[0])))
 
-    eta_bytes = np.arange(h, dtype="<f8").tobytes()
-    u_bytes = np.arange(n_u + h, dtype="<f8").tobytes()
-    step = dict.fromkeys(ids, 0)
-    u_sent = dict.fromkeys(ids, False)
-    meas: dict[int, set[int]] = {i: set() for i in ids}
-    etas: dict[tuple[int, int], set[int]] = {}
-    pending: list[tuple[str, int, bytes]] = []
-    started = False
     next_hello = 0.0
-
-    def publish_eta(i: int, k: int) -> None:
-        data = _K.pack(k) + eta_bytes
-        pub_eta[i].put(data)
-        if i in subs_of:
-            pending.append(("eta", i, data))
-
-    def advance(i: int) -> None:
-        while True:
-            k = step[i]
-            if not u_sent[i]:
-                if k not in meas[i]:
-                    return
-                meas[i].discard(k)
-                pub_u[i].put(_K.pack(k) + u_bytes)
-                u_sent[i] = True
-            have = etas.get((i, k), set())
-            if not need[i] <= have:
-                return
-            etas.pop((i, k), None)
-            u_sent[i] = False
-            step[i] = k + 1
-            publish_eta(i, k + 1)
-
     while True:
-        if not started and time.monotonic() >= next_hello:
-            for i in ids:
-                publish_eta(i, 0)
-            next_hello = time.monotonic() + 0.05
-        if pending:
-            tag, val, data = pending.pop()
-        else:
-            try:
-                tag, val, data = q.get(timeout=0.05 if not started else 30)
-            except queue.Empty:
-                if started:
-                    break
-                continue
-        if tag == "ctl":
-            cmd = data.decode()
-            if cmd == "stop":
-                break
-            if cmd == "probe":
+        if not direct[0] and time.monotonic() >= next_hello:
+            with lock:
                 for i in ids:
-                    if (need[i] - {0}) <= etas.get((i, 0), set()):
-                        pub_u[i].put(b"ready")
+                    publish_eta(i, 0)
+            next_hello = time.monotonic() + 0.05
+        try:
+            tag, val, data = q.get(timeout=0.05 if not direct[0] else 30)
+        except queue.Empty:
+            if direct[0]:
+                break
             continue
-        if tag == "meas":
-            started = True
-            meas[val].add(_K.unpack_from(data)[0])
-            advance(val)
-        elif tag == "eta":
-            k = _K.unpack_from(data)[0]
-            for i in subs_of.get(val, ()):
-                if k >= step[i]:
-                    etas.setdefault((i, k), set()).add(val)
-                    advance(i)
+        with lock:
+            if tag == "ctl":
+                cmd = data.decode()
+                if cmd == "stop":
+                    break
+                if cmd == "probe":
+                    for i in ids:
+                        if (need[i] - {0}) <= etas.get((i, 0), set()):
+                            pub_u[i].put(b"ready")
+                continue
+            handle(tag, val, data)
+            if tag == "meas" and not direct[0]:  # the run started: what is queued, then direct
+                while True:
+                    try:
+                        ev = q.get_nowait()
+                    except queue.Empty:
+                        break
+                    if ev[0] == "ctl":
+                        q.put(ev)
+                        break
+                    handle(*ev)
+                direct[0] = True
+    direct[0] = False
     for obj in reversed(keep):
         obj.undeclare()
     s.close()
@@ -194,10 +224,22 @@ def bare_row(steps: int, warmup: int, per_process: int) -> float:
     ids = [c.i for c in configs]
     slot = {i: n for n, i in enumerate(ids)}
     keep: list[Any] = []
+    # as ZenohTransport: U of the step being collected is gathered in the callback, and the
+    # worker is woken once, when every agent's U is in
+    lock = threading.Lock()
+    collect: list[bytes | None] = [None]
+    seen: set[int] = set()
     for i in ids:
 
         def on(sample, put=q.put, i=i):
-            put((i, sample.payload.to_bytes()))
+            data = sample.payload.to_bytes()
+            with lock:
+                if collect[0] is not None and data[:8] == collect[0]:
+                    seen.add(i)
+                    if len(seen) == len(ids):
+                        put((0, b"all"))
+                    return
+            put((i, data))
 
         keep.append(s.declare_subscriber(keys.u(i), zenoh.handlers.Callback(on, indirect=False)))
     pub_r = s.declare_publisher(keys.eta(0), congestion_control=block)
@@ -243,19 +285,19 @@ def bare_row(steps: int, warmup: int, per_process: int) -> float:
                     break
                 if data == b"ready":
                     ready.add(i)
-        r = _K.pack(0) + np.zeros(sizes[2]).tobytes()
-        x = np.zeros(sizes[0]).tobytes()
+        r = np.zeros(sizes[2]).tobytes() + _PAD
+        x = np.zeros(sizes[0]).tobytes() + _PAD
 
         def step(k: int) -> None:
             kb = _K.pack(k)
-            pub_r.put(kb + r[8:])
+            with lock:
+                collect[0] = kb
+                seen.clear()
+            pub_r.put(kb + r)
             for p in pub_meas:
                 p.put(kb + x)
-            got = 0
-            while got < len(ids):
-                i, data = q.get(timeout=10)
-                if data[:8] == kb:
-                    got += 1
+            while q.get(timeout=10)[1] != b"all":
+                pass
 
         for k in range(warmup):
             step(k)

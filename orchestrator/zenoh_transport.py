@@ -67,6 +67,7 @@ import secrets
 import shlex
 import shutil
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -99,7 +100,15 @@ from ..agents.runtime import (
     close_session,
     make_zenoh_config,
 )
-from ..agents.wire import VERSION, Kind, Signer, Verifier, check_version
+from ..agents.wire import (
+    VERSION,
+    FloatEncoder,
+    FloatStream,
+    Kind,
+    Signer,
+    Verifier,
+    check_version,
+)
 from .plant_host import RemotePlant
 from .plants import FmuPlant, Plant
 from .transport import AgentReply, RunSetup
@@ -117,6 +126,8 @@ _PLANT_REPLIES = frozenset({Kind.PLANT_VALUES, Kind.PLANT_INFO, Kind.PLANT_ERROR
 
 _PROBE_PERIOD = 0.05
 _POLL_PERIOD = 0.25
+_EV_UWAKE = 7  # every agent's U of the step being collected has (probably) arrived
+_K_PACK = struct.Struct("<Q").pack
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -276,6 +287,7 @@ class ZenohTransport:
         self._injector: Injector | None = None
         self._links: dict[int, dict[int, Any]] = {}  # agent i -> in-link j -> its report
         self._inject_reports: dict[str, Any] = {}  # process (first agent) -> counts
+        self._direct_from: dict[str, int] = {}  # process (first agent) -> step (STATS)
         self._remote: dict[str, RemotePlant] = {}  # by participant name
         self._rp_by_index: dict[int, RemotePlant] = {}
         self._plant_alive: set[int] = set()
@@ -308,6 +320,15 @@ class ZenohTransport:
         self._ctl_seq = 0
         self._sizes: list[tuple[int, int, int]] = []
         self._meas_sizes: list[int] = []
+        # the step path (see _exchange): encoders of r / MEAS, checkers of U, and the U
+        # messages of the step being collected, gathered by the subscriber callbacks
+        self._enc_r: FloatEncoder | None = None
+        self._enc_meas: list[FloatEncoder] = []
+        self._u_in: list[FloatStream] = []
+        self._ulock = threading.Lock()
+        self._collect_k: bytes | None = None
+        self._ubuf: list[tuple[int, bytes]] = []
+        self._useen: set[int] = set()
         self.timeout = 10.0
         self.run_id = ""
 
@@ -370,6 +391,16 @@ class ZenohTransport:
         self._secret = setup.secret or secrets.token_bytes(32)
         self.signer = Signer(self._secret, setup.run_id)
         self.verifier = Verifier(self._secret, setup.run_id, role="orchestrator")
+        h0 = int(self._configs[0].eta0.shape[0])
+        self._enc_r = self.signer.float_stream(Kind.ETA, 0, 0, h0)
+        self._enc_meas = [
+            self.signer.float_stream(Kind.MEAS, 0, c.i, n)
+            for c, n in zip(self._configs, self._meas_sizes, strict=True)
+        ]
+        self._u_in = [
+            self.verifier.float_stream(Kind.U, c.i, c.i, sum(sz))
+            for c, sz in zip(self._configs, self._sizes, strict=True)
+        ]
         self.timeout = float(self._timeout if self._timeout is not None else setup.timeout)
         if self._link_policy is not None:
             self._configs = self._with_link_policy(self._configs, self._link_policy)
@@ -503,7 +534,7 @@ class ZenohTransport:
         block = zenoh.CongestionControl.BLOCK
         q = self._q
         for slot, cfg in enumerate(self._configs):
-            self._keep.append(s.declare_subscriber(keys.u(cfg.i), _sample_cb(q, _EV_U, slot)))
+            self._keep.append(s.declare_subscriber(keys.u(cfg.i), self._u_callback(slot)))
 
         def on_token(sample: zenoh.Sample, put=q.put, PUT=zenoh.SampleKind.PUT) -> None:
             put((_EV_ALIVE, 1 if sample.kind == PUT else 0, str(sample.key_expr)))
@@ -904,6 +935,8 @@ class ZenohTransport:
                             self._links[int(a)] = {int(j): r for j, r in per.items()}
                 if isinstance(msg.obj.get("inject"), dict):
                     self._inject_reports[str(i)] = msg.obj["inject"]
+                if isinstance(msg.obj.get("direct_from"), int):
+                    self._direct_from[str(i)] = msg.obj["direct_from"]
             return False
         if kind == Kind.ERROR:
             msg = v.verify(data, kinds=Kind.ERROR, sender=i, subject=i)
@@ -1198,36 +1231,103 @@ class ZenohTransport:
             self._failed = self._failed or f"step {k}: {exc}"
             raise
 
+    def _u_callback(self, slot: int) -> zenoh.handlers.Callback:
+        """Agent ``slot``'s u key. While a step is collected, a message that says it is U of
+        that step is gathered without waking the worker, which is woken once when every
+        agent has sent one; the worker verifies them all (a forged or wrong one is counted
+        and waited past). Everything else goes onto the queue."""
+        put = self._q.put
+        lock = self._ulock
+        seen = self._useen
+        n = len(self._configs)
+        U = int(Kind.U)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            data = sample.payload.to_bytes()
+            with lock:
+                kb = self._collect_k
+                if kb is not None and len(data) > 24 and data[5] == U and data[16:24] == kb:
+                    self._ubuf.append((slot, data))
+                    if slot not in seen:
+                        seen.add(slot)
+                        if len(seen) == n:
+                            put((_EV_UWAKE, 0, None))
+                    return
+            put((_EV_U, slot, data))
+
+        return zenoh.handlers.Callback(on_sample, indirect=False)
+
+    def _take_u(self, k: int | None) -> list[tuple[int, bytes]]:
+        """The gathered U messages; ``k``: collect step k's from now on (None: stop)."""
+        with self._ulock:
+            buf, self._ubuf = self._ubuf, []
+            if k is None:
+                self._collect_k = None
+            elif self._collect_k is None:
+                self._collect_k = _K_PACK(k)
+                self._useen.clear()
+        return buf
+
     def _exchange(
         self, k: int, r: np.ndarray, meas: Sequence[np.ndarray | None]
     ) -> list[AgentReply]:
-        sign = self.signer.floats
-        self._pub_r.put(sign(Kind.ETA, 0, 0, k, r))
-        for pub, cfg, mi in zip(self._pub_meas, self._configs, meas, strict=True):
-            pub.put(sign(Kind.MEAS, 0, cfg.i, k, mi))
-        replies: list[AgentReply | None] = [None] * len(self._configs)
-        missing = len(replies)
-        deadline = time.monotonic() + self.timeout
-        get = self._q.get
-        while missing:
-            now = time.monotonic()
-            try:
-                ev = get(timeout=max(min(deadline - now, _POLL_PERIOD), 0.0))
-            except queue.Empty:
-                self._check_children(k)
-                if time.monotonic() >= deadline:
-                    self._timeout_error(k, replies)
-                continue
-            tag, val, data = ev
-            if tag == _EV_U:
-                if replies[val] is None and self._on_u(val, data, k, replies):
-                    missing -= 1
-                elif replies[val] is not None:
-                    self._on_u(val, data, k, replies)  # a duplicate: count it
-            else:
-                self._handle_idle(ev, k)
+        assert self._enc_r is not None
+        self._take_u(k)
+        try:
+            self._pub_r.put(self._enc_r.encode(k, r))
+            for pub, enc, cfg, mi in zip(
+                self._pub_meas, self._enc_meas, self._configs, meas, strict=True
+            ):
+                pub.put(
+                    self.signer.floats(Kind.MEAS, 0, cfg.i, k, mi)
+                    if mi is None
+                    else enc.encode(k, mi)
+                )
+            replies: list[AgentReply | None] = [None] * len(self._configs)
+            missing = len(replies)
+            deadline = time.monotonic() + self.timeout
+            get = self._q.get
+            while missing:
+                now = time.monotonic()
+                try:
+                    ev = get(timeout=max(min(deadline - now, _POLL_PERIOD), 0.0))
+                except queue.Empty:
+                    for slot, data in self._take_u(k):
+                        missing -= self._on_step_u(slot, data, k, replies)
+                    if not missing:
+                        break
+                    self._check_children(k)
+                    if time.monotonic() >= deadline:
+                        self._timeout_error(k, replies)
+                    continue
+                tag, val, data = ev
+                if tag == _EV_U:
+                    missing -= self._on_step_u(val, data, k, replies)
+                elif tag != _EV_UWAKE:
+                    self._handle_idle(ev, k)
+                for slot, data in self._take_u(k):
+                    missing -= self._on_step_u(slot, data, k, replies)
+        finally:
+            late = self._take_u(None)
+        for slot, data in late:  # duplicates that came in meanwhile: verified and counted
+            self._on_step_u(slot, data, k, replies)
         self._k = k + 1
         return replies  # type: ignore[return-value]
+
+    def _on_step_u(self, slot: int, data: bytes, k: int, replies: list[AgentReply | None]) -> int:
+        """One message on agent ``slot``'s u key during step k; 1 when it is the awaited U(k)."""
+        if replies[slot] is not None or data[5:6] != b"\x02":
+            self._on_u(slot, data, k, replies)  # a duplicate is counted; READY, ERROR, ...
+            return 0
+        got = self._u_in[slot].verify(data, k, k)
+        if got is None:
+            return 0
+        vals = got[1]
+        m, h, n = self._sizes[slot]
+        replies[slot] = AgentReply(
+            vals[:m].copy(), vals[m : m + h].copy(), vals[m + h :].copy() if n else None
+        )
+        return 1
 
     def _timeout_error(self, k: int, replies: list[AgentReply | None]) -> None:
         missing = [c for c, rep in zip(self._configs, replies, strict=True) if rep is None]
@@ -1331,6 +1431,7 @@ class ZenohTransport:
             inject = {"orchestrator": own_inj, **inject}
         if inject:
             out["inject"] = inject
+        out["direct_from"] = dict(self._direct_from)
         return out
 
     def _link_stats(self) -> dict[str, Any]:

@@ -325,6 +325,8 @@ def test_clean_run_verifies_and_rejects_nothing(clean):
     assert rep["complete_up_to"] == STEPS - 1
     stats = _log_stats(clean.log)
     assert stats["rejected"] == {}, stats["rejected"]  # the listening intruder sent nothing
+    assert set(stats["direct_from"]) == {str(i) for i in range(1, 7)}  # callbacks from k <= 1
+    assert max(stats["direct_from"].values()) <= 1
     saved = clean.result["intruder"]["saved"]
     assert len(saved["seen"]) == 1 + 6 + 6 + 6, saved  # r, eta_1..6, u_1..6, meas_1..6
     _no_orphans(clean)
@@ -818,6 +820,7 @@ def test_delayed_reordered_duplicated_messages_change_nothing(work, fmu_dir, cle
     assert rejected.get("duplicate", 0) > 0, rejected  # the copies, counted and dropped
     assert set(rejected) <= {"duplicate", "stale"}, rejected  # nothing else went wrong
     assert all(rc == 0 for rc in res["returncodes"])
+    assert stats["direct_from"] == {}  # injection keeps the step path on the worker thread
     _no_orphans(o)
 
 

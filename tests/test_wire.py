@@ -234,6 +234,80 @@ def test_forget_resets_a_stream(pair) -> None:
 
 
 # -- secrets and keys -------------------------------------------------------------------------
+# -- the step path: FloatEncoder / FloatStream ------------------------------------------------
+def test_float_encoder_bytes_equal_signer_floats() -> None:
+    s = Signer(SECRET, RUN)
+    rng = np.random.default_rng(3)
+    enc = s.float_stream(Kind.U, 4, 4, 2 + 4 + 3)
+    for k in (0, 1, 2**40 + 7):
+        u, e, x = rng.normal(size=2), rng.normal(size=4), rng.normal(size=3)
+        assert enc.encode(k, u, e, x) == s.floats(Kind.U, 4, 4, k, u, e, x)
+        assert enc.encode(k, u, e, None, x) == s.floats(Kind.U, 4, 4, k, u, e, x)
+    ints = np.arange(4)  # not float64: converted, as Signer.floats does
+    assert s.float_stream(Kind.ETA, 1, 1, 4).encode(5, ints) == eta(s, 5, ints.astype(float))
+    with pytest.raises(ValueError, match="U message of 4: expected 9 values, got 6"):
+        enc.encode(1, u, e)
+
+
+def _mutations(signer: Signer) -> list[bytes]:
+    """Messages on the ETA stream of agent 1 (4 floats): good ones and every kind of bad."""
+    good = eta(signer, 5)
+    out = [good, eta(signer, 4), eta(signer, 6), eta(signer, 9), eta(signer, 5)]
+    out += [eta(signer, 7, flags=FLAG_REPEAT), eta(signer, 7), eta(signer, 7, flags=FLAG_REPEAT)]
+    out += [eta(signer, 8, (1.0, np.nan, 0.0, 0.0)), eta(signer, 8, (np.inf, 0, 0, 0))]
+    out += [eta(signer, 8, (0.0, 0.0, 0.0, -np.inf)), eta(signer, 8, (-0.0, 1e308, -1e308, 5))]
+    out += [eta(signer, 8, (1.0, 2.0)), eta(signer, 8, sender=2)]
+    out += [
+        signer.floats(Kind.U, 1, 1, 8, np.zeros(4)),
+        Signer(b"y" * 32, RUN).floats(Kind.ETA, 1, 1, 8, np.zeros(4)),
+    ]
+    out += [Signer(SECRET, "run-2").floats(Kind.ETA, 1, 1, 8, np.zeros(4))]
+    out += [good[:-1], good + b"x", b"", good[:40]]
+    for pos in (0, 4, 5, 6, 8, 12, 16, 24, 32, 36, 60, len(good) - 1):
+        bad = bytearray(eta(signer, 10))
+        bad[pos] ^= 0x01
+        out.append(bytes(bad))
+    out.append(eta(signer, 10))
+    return out
+
+
+@pytest.mark.parametrize("window", [(None, None), (5, 7), (6, 6), (0, 100)])
+def test_float_stream_verdicts_equal_verifier(window) -> None:
+    """FloatStream takes shortcuts; its verdicts, values and counts must be verify()'s."""
+    signer = Signer(SECRET, RUN)
+    slow, fast = Verifier(SECRET, RUN), Verifier(SECRET, RUN)
+    stream = fast.float_stream(Kind.ETA, 1, 1, 4)
+    lo, hi = window
+    for n, data in enumerate(_mutations(signer)):
+        msg = slow.verify(data, kinds=Kind.ETA, sender=1, subject=1, min_k=lo, max_k=hi, n_floats=4)
+        got = stream.verify(data, lo, hi)
+        assert (msg is None) == (got is None), n
+        assert slow.last_reason == fast.last_reason, n
+        if msg is not None:
+            assert got is not None
+            assert got[0] == msg.k
+            assert np.array_equal(got[1], msg.values) and got[1].dtype == np.float64
+        assert slow.counts() == fast.counts(), n
+    reasons = set(fast.counts()["rejected"])
+    assert {"bad_mac", "malformed", "foreign_run", "wrong_kind", "wrong_sender"} <= reasons
+    assert "version" in reasons
+    if window == (5, 7):
+        assert {"future", "stale", "duplicate"} <= reasons
+
+
+def test_float_stream_other_sizes_take_verify() -> None:
+    """A stream whose size depends on k (law 50's MEAS: empty at k = 0) defers to verify."""
+    s, v = Signer(SECRET, RUN), Verifier(SECRET, RUN)
+    stream = v.float_stream(Kind.MEAS, 0, 3, 2, n_floats=lambda k: 0 if k == 0 else 2)
+    k0, vals0 = stream.verify(s.floats(Kind.MEAS, 0, 3, 0), 0, 1)
+    assert k0 == 0 and vals0.size == 0
+    k1, vals1 = stream.verify(s.floats(Kind.MEAS, 0, 3, 1, np.array([1.0, 2.0])), 1, 2)
+    assert k1 == 1 and vals1.tolist() == [1.0, 2.0]
+    assert stream.verify(s.floats(Kind.MEAS, 0, 3, 2), 2, 3) is None
+    assert v.last_reason == "malformed"
+    assert v.counts() == {"accepted": 2, "repeats": 0, "rejected": {"malformed": 1}}
+
+
 def test_secret_from_hex() -> None:
     assert secret_from_hex(" " + SECRET.hex() + "\n") == SECRET
     with pytest.raises(ValueError, match="at least 16 bytes"):

@@ -146,6 +146,9 @@ def test_paper_example_six_processes_bit_identical(spec):
     assert set(stats["agents"]) == {str(i) for i in range(1, 7)}
     assert stats["orchestrator"]["accepted"] >= 600  # 6 agents x 100 U replies
     assert all(p.poll() == 0 for p in tr.processes)  # stopped cleanly, no orphans
+    # the step path ran in the Zenoh callbacks from the first steps on (runtime docstring)
+    assert set(stats["direct_from"]) == {str(i) for i in range(1, 7)}
+    assert max(stats["direct_from"].values()) <= 1
 
 
 @pytest.mark.zenoh
