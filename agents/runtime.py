@@ -1085,11 +1085,9 @@ class PeerProcess:
                     return
                 self._self_stop(k)
             have = h.etas.get(k)
-            if (
-                have is None
-                or len(have) < len(h.neighbours)
-                or any(j not in have for j in h.neighbours)
-            ):
+            # the keys of etas[k] are in-neighbours (one verified stream each): all are in
+            # when there are as many
+            if have is None or len(have) < len(h.neighbours):
                 if not h.expired:
                     return
                 states = self._with_held(h, k, have or {})

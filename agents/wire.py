@@ -227,9 +227,13 @@ _FLOAT_KINDS = frozenset(
 _KINDS = {int(kd): kd for kd in Kind}
 _MIN_SIZE = HEADER_SIZE + TAG_SIZE
 _HEADER_UNPACK = _HEADER.unpack_from
-_hmac_digest = hmac.digest
+try:  # OpenSSL's one-shot HMAC without the hmac module's Python frame (what hmac.digest calls)
+    from _hashlib import hmac_digest as _hmac_digest
+except ImportError:  # pragma: no cover - a Python built without OpenSSL
+    _hmac_digest = hmac.digest  # type: ignore[assignment]
 _compare_digest = hmac.compare_digest
 _isfinite = np.isfinite
+_all = np.logical_and.reduce
 _K_PACK = struct.Struct("<Q").pack
 _K_UNPACK = struct.Struct("<Q").unpack_from
 _L_PACK = struct.Struct("<I").pack
@@ -581,7 +585,7 @@ class FloatStream:
             return None
         if self._n:
             values = np.frombuffer(data, "<f8", self._n, HEADER_SIZE)
-            if not _isfinite(values).all():
+            if not _all(_isfinite(values)):
                 v._reject("malformed")
                 return None
         else:
