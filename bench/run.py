@@ -85,17 +85,20 @@ def measure(row: str, scen: str, steps: int) -> dict:
             raise RuntimeError(res.error)
         dt = steps / res.steps_per_second
         if row == "local":
-            # the FMU part of a step: set + get + doStep on every FMU, nothing else
+            # the FMU part of a step as the master runs it: the get, set and doStep phases of
+            # its PlantBatch over every FMU, nothing else
+            from bipform.orchestrator.plants import PlantBatch
+
             plants = [parts.leader, *parts.followers]
             for p in plants:
                 p.setup()
+            batch = PlantBatch(plants)
             u = [np.zeros(getattr(p, "nu", 0)) for p in plants]
             t1 = time.perf_counter()
             for k in range(steps):
-                for p, uk in zip(plants, u):
-                    p.set_inputs(uk)
-                    p.get()
-                    p.do_step(k)
+                batch.get()
+                batch.set_inputs(u)
+                batch.do_step(k)
             out["fmu_step_us"] = (time.perf_counter() - t1) / (steps * len(plants)) * 1e6
             for p in plants:
                 p.terminate()

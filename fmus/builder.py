@@ -65,6 +65,7 @@ import numpy as np
 __all__ = [
     "FmuBuildError",
     "PlantLayout",
+    "build_batch_library",
     "build_plant_fmu",
     "compile_count",
     "default_cache_dir",
@@ -81,6 +82,15 @@ C_SOURCE_DIR = pathlib.Path(__file__).resolve().parent / "c"
 _COMMON_SOURCES = ("plant_model.c", "plant_common.c")
 _HEADERS = ("plant_model.h", "plant_common.h")
 _GLUE = {2: "fmi2_functions.c", 3: "fmi3_functions.c"}
+#: The batched stepper of :class:`~bipform.orchestrator.plants.PlantBatch` and the FMI headers
+#: it includes (from fmpy).
+BATCH_SOURCE = pathlib.Path(__file__).resolve().parent / "batch.c"
+_BATCH_HEADERS = (
+    "fmi2FunctionTypes.h",
+    "fmi2TypesPlatform.h",
+    "fmi3FunctionTypes.h",
+    "fmi3PlatformTypes.h",
+)
 _COMPILE_FLAGS = (
     "-std=c99",
     "-O2",
@@ -110,7 +120,8 @@ class FmuBuildError(RuntimeError):
 
 
 def compile_count() -> int:
-    """Number of C compilations :func:`build_plant_fmu` has run in this process.
+    """Number of C compilations :func:`build_plant_fmu` and :func:`build_batch_library` have
+    run in this process.
 
     A cache hit does not compile, so tests can assert that an identical second build left this
     counter unchanged.
@@ -324,6 +335,57 @@ def build_plant_fmu(
     return out
 
 
+def build_batch_library(cache_dir: PathLike | None = None) -> pathlib.Path:
+    """The batched stepper (``batch.c``) as a shared library in the content-hash cache.
+
+    Compiled on first use, like a plant FMU, into ``cache_dir`` (default
+    :func:`default_cache_dir`); the key covers the source, the FMI headers it includes, the
+    compile flags and the platform, so a cached library is used without a compiler.
+
+    Returns
+    -------
+    pathlib.Path
+        The library in the cache (it is loaded from there).
+
+    Raises
+    ------
+    FmuBuildError
+        No C compiler, the compilation failed, or the cache is not writable.
+    """
+    try:
+        source = BATCH_SOURCE.read_bytes()
+    except OSError as exc:
+        raise FmuBuildError(f"C source {BATCH_SOURCE} is missing: {exc}") from exc
+    headers = _fmi_headers_dir()
+    platform_dir, ext = _platform_binary_dir(2)
+    key = hashlib.sha256()
+    for part in (
+        BUILDER_VERSION.encode(),
+        " ".join(_COMPILE_FLAGS).encode(),
+        f"{platform_dir}{ext}".encode(),
+        source,
+        *((headers / name).read_bytes() for name in _BATCH_HEADERS),
+    ):
+        key.update(part + b"\0")
+    cache = pathlib.Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    library = cache / f"bipform_batch-{key.hexdigest()[:40]}{ext}"
+    if library.is_file():
+        return library
+    with tempfile.TemporaryDirectory(prefix="bipform-batch-") as tmp:
+        work = pathlib.Path(tmp)
+        (work / BATCH_SOURCE.name).write_bytes(source)
+        built = work / f"bipform_batch{ext}"
+        _compile(work, [BATCH_SOURCE.name], built, what="the batched stepper")
+        try:
+            cache.mkdir(parents=True, exist_ok=True)
+            _copy_atomic(built, library)
+        except OSError as exc:
+            raise FmuBuildError(
+                f"cannot write the batched stepper to the cache {cache}: {exc}"
+            ) from exc
+    return library
+
+
 # --------------------------------------------------------------------------------------------
 # internals
 # --------------------------------------------------------------------------------------------
@@ -505,7 +567,12 @@ def _find_compiler() -> list[str]:
     raise FmuBuildError("no C compiler found: set $CC or install cc/gcc")
 
 
-def _compile(sources_dir: pathlib.Path, c_files: Sequence[str], output: pathlib.Path) -> None:
+def _compile(
+    sources_dir: pathlib.Path,
+    c_files: Sequence[str],
+    output: pathlib.Path,
+    what: str = "the plant FMU",
+) -> None:
     global _compilations
     compiler = _find_compiler()
     # run inside sources/ with relative file names: no temporary paths end up in the binary,
@@ -540,7 +607,7 @@ def _compile(sources_dir: pathlib.Path, c_files: Sequence[str], output: pathlib.
     if proc.returncode != 0 or not output.is_file():
         details = "\n".join(s for s in (proc.stderr.strip(), proc.stdout.strip()) if s)
         raise FmuBuildError(
-            f"compiling the plant FMU failed (exit status {proc.returncode}):\n"
+            f"compiling {what} failed (exit status {proc.returncode}):\n"
             f"  {shlex.join(cmd)}\n" + (details if details else "(the compiler printed nothing)")
         )
 

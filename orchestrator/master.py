@@ -9,6 +9,9 @@ One step k (ARCHITECTURE.md):
 4. doStep on every FMU (k*Ts -> (k+1)*Ts);
 5. the step is complete: ``observer.step_complete(k, record)`` (MCAP log, progress bar).
 
+Steps 1, 3 and 4 are phases of a :class:`~bipform.orchestrator.plants.PlantBatch` over the
+leader and the followers: one call into the compiled stepper serves every local FMU.
+
 A step whose doStep fails is not complete: the log holds steps 0..k-1 and the error names
 the participant and the step. Observers are finished on every exit path.
 """
@@ -30,7 +33,7 @@ from ..agents.errors import BipformError
 from ..agents.laws import agent_configs
 from ..agents.model import Law, Scenario
 from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord
-from .plants import FmuPlant, Plant, fmu_variables
+from .plants import FmuPlant, Plant, PlantBatch, fmu_variables
 from .transport import ControllerTransport, LocalTransport, RunSetup
 
 __all__ = ["CertificateError", "Participants", "build_plants", "run", "new_run_id", "versions"]
@@ -266,26 +269,21 @@ def run(
             prepare(setup)
         for p in [leader, *fol]:
             p.setup()
+        plants = PlantBatch([leader, *fol])
         transport.start(setup)
         t0 = time.perf_counter()  # the rate counts the lock-step loop, not the join
         state_law = law == "state"
         y_prev: list[np.ndarray | None] = [None] * len(fol)
-        feed = [p.has_feedthrough for p in fol]
+        no_input = np.zeros(0)  # the leader takes no input
         last_e = None
         for k in range(K):
-            _, r = leader.get()
-            pre = [p.get() for p in fol]
+            (_, r), *pre = plants.get()
             meas = [x for _, x in pre] if state_law else y_prev
             replies = transport.exchange(k, r, meas)
-            ys: list[np.ndarray] = []
-            for i, (p, rep) in enumerate(zip(fol, replies)):
-                p.set_inputs(rep.u)
-                ys.append(p.get_outputs() if feed[i] else pre[i][0])
+            _, *ys = plants.set_inputs([no_input, *(rep.u for rep in replies)])
             yr = Cr @ r
             e = [y - di * yr - de for y, di, de in zip(ys, d, deltas)]
-            leader.do_step(k)
-            for p in fol:
-                p.do_step(k)
+            plants.do_step(k)
             rec = StepRecord(
                 k=k,
                 r=r,

@@ -1,32 +1,44 @@
 """Plant participants: FMUs stepped through fmpy with a cheap hot loop.
 
-The master knows one small interface (:class:`Plant`); call order, as in libcosim's slave:
+The master knows one small interface (:class:`Plant`); its call order per lock step:
 
-    setup()  ->  ( set_inputs(u) -> get() -> do_step(k) )*  ->  terminate()
+    setup()  ->  ( get() -> set_inputs(u) [-> get_outputs()] -> do_step(k) )*  ->  terminate()
 
-``get()`` returns (y, x) as they are now: after ``set_inputs`` y includes the direct
-feedthrough D u. Value references are resolved once; each step costs one batched set
+``get()`` returns (y, x) as they are now (x(k), and y(k) with the previous input); after
+``set_inputs`` the feedthrough plants are read again with ``get_outputs()``, whose y includes
+the direct feedthrough D u(k). Value references are resolved once; each step costs one batched set
 (inputs), one batched get (outputs and states) and one doStep, through fmpy's raw ctypes
 functions with preallocated buffers (the status is checked here and turned into a
 :class:`~bipform.agents.errors.ParticipantError` naming the participant, the call, the step
 and the FMU's own log).
+
+:class:`PlantBatch` steps the plants of a run phase by phase (get, set, doStep) the way the
+master does. The FmuPlants in it go through a small compiled stepper (``bipform/fmus/batch.c``,
+built into the FMU cache at first use) that makes the same FMI calls for all of them in one
+call from Python; any other plant keeps its own calls, in the same order. Without a C compiler,
+or with ``$BIPFORM_NATIVE_BATCH=0``, every plant is called one by one (same results, bit for
+bit).
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
+import itertools
+import os
 import shutil
 import tempfile
+import warnings
 from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, NoReturn, Protocol, cast
 
 import numpy as np
 
 from ..agents.errors import ParticipantError
 
-__all__ = ["Plant", "FmuPlant", "fmu_variables"]
+__all__ = ["Plant", "FmuPlant", "PlantBatch", "fmu_variables"]
 
 _STATUS = ["OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING"]
 
@@ -247,6 +259,32 @@ class FmuPlant:
         self._u_ptr = self._u_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
         self._o_ptr = self._o_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
 
+    def _batch_entry(self) -> _BatchPlant:
+        """This plant's FMI calls for the batched stepper (its buffers are set by the batch)."""
+        if self._slave is None:
+            raise ParticipantError(f"{self.name}: batched before setup", participant=self.name)
+
+        def address(f: Any) -> int | None:
+            return ctypes.cast(f, ctypes.c_void_p).value
+
+        return _BatchPlant(
+            fmi_version=3 if self.fmi3 else 2,
+            feedthrough=self.has_feedthrough,
+            instance=self._c,
+            get=address(self._get),
+            set=address(self._set),
+            do_step=address(self._do),
+            u_vr=ctypes.addressof(self._u_vr),
+            n_u_vr=len(self._u_vr),
+            nu=self.nu,
+            o_vr=ctypes.addressof(self._o_vr),
+            n_o_vr=len(self._o_vr),
+            no=self.ny + self.nx,
+            n_y_vr=len(self._y_vr),
+            ny=self.ny,
+            Ts=self.Ts,
+        )
+
     # -- hot loop ----------------------------------------------------------------------------
     def set_inputs(self, u: np.ndarray) -> None:
         if not self.nu:
@@ -352,7 +390,7 @@ class FmuPlant:
             self._tmp = ""
 
     # -- errors ------------------------------------------------------------------------------
-    def _fail(self, what: str, status: int, k: int | None = None) -> None:
+    def _fail(self, what: str, status: int, k: int | None = None) -> NoReturn:
         k = self._k if k is None else k
         label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
         self._alive = status < 4
@@ -369,3 +407,216 @@ class FmuPlant:
 
     def _logger3(self, env, status, category, message) -> None:
         self._log.append(message.decode("utf-8", "replace") if message else "")
+
+
+# -- the batched stepper ------------------------------------------------------------------------
+class _BatchPlant(ctypes.Structure):
+    """``BatchPlant`` of batch.c (function pointers, value references and buffers as addresses)."""
+
+    _fields_ = [
+        ("fmi_version", ctypes.c_int),
+        ("feedthrough", ctypes.c_int),
+        ("instance", ctypes.c_void_p),
+        ("get", ctypes.c_void_p),
+        ("set", ctypes.c_void_p),
+        ("do_step", ctypes.c_void_p),
+        ("u_vr", ctypes.c_void_p),
+        ("n_u_vr", ctypes.c_size_t),
+        ("nu", ctypes.c_size_t),
+        ("o_vr", ctypes.c_void_p),
+        ("n_o_vr", ctypes.c_size_t),
+        ("no", ctypes.c_size_t),
+        ("n_y_vr", ctypes.c_size_t),
+        ("ny", ctypes.c_size_t),
+        ("u", ctypes.c_void_p),
+        ("o", ctypes.c_void_p),
+        ("Ts", ctypes.c_double),
+    ]
+
+
+class _BatchFailure(ctypes.Structure):
+    _fields_ = [("index", ctypes.c_size_t), ("call", ctypes.c_int), ("status", ctypes.c_int)]
+
+
+#: BatchFailure.call -> the call as FmuPlant names it in its errors
+_BATCH_CALLS = ("get outputs", "set inputs", "doStep")
+_HOT_LOOP = ("set_inputs", "get", "get_outputs", "do_step")
+
+
+@functools.cache
+def _load_batch(path: str) -> ctypes.CDLL:
+    lib = ctypes.CDLL(path)
+    lib.bipform_batch_plant_size.restype = ctypes.c_size_t
+    size = lib.bipform_batch_plant_size()
+    if size != ctypes.sizeof(_BatchPlant):
+        raise RuntimeError(
+            f"{path}: BatchPlant has {size} bytes in C but {ctypes.sizeof(_BatchPlant)} in "
+            "plants.py (batch.c and _BatchPlant disagree)"
+        )
+    phase: list[Any] = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_size_t]  # plants, lo, hi
+    lib.bipform_batch_get.argtypes = [*phase, ctypes.c_void_p]
+    lib.bipform_batch_set.argtypes = [*phase, ctypes.c_void_p]
+    lib.bipform_batch_do_step.argtypes = [*phase, ctypes.c_longlong, ctypes.c_void_p]
+    for f in (lib.bipform_batch_get, lib.bipform_batch_set, lib.bipform_batch_do_step):
+        f.restype = ctypes.c_int
+    return lib
+
+
+def _batch_library() -> ctypes.CDLL | None:
+    """The compiled batched stepper, or None ($BIPFORM_NATIVE_BATCH=0, or it cannot be built)."""
+    if os.environ.get("BIPFORM_NATIVE_BATCH", "") == "0":
+        return None
+    from ..fmus.builder import FmuBuildError, build_batch_library
+
+    try:
+        path = build_batch_library()
+    except FmuBuildError as exc:
+        warnings.warn(
+            f"bipform: no batched stepper ({exc}); the FMUs are stepped one by one "
+            "(slower; $BIPFORM_NATIVE_BATCH=0 silences this)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
+    return _load_batch(str(path))
+
+
+def _batchable(p: Plant) -> bool:
+    """An FmuPlant whose hot loop is FmuPlant's own (a subclass overriding it keeps its calls)."""
+    return isinstance(p, FmuPlant) and all(
+        getattr(type(p), m) is getattr(FmuPlant, m) for m in _HOT_LOOP
+    )
+
+
+class _Run:
+    """Consecutive batched plants: entries [lo, hi) of the C array, ``plants[members]``."""
+
+    def __init__(self, first: int, lo: int, plants: list[FmuPlant], u_at: int, o_at: int) -> None:
+        self.lo, self.hi = lo, lo + len(plants)
+        self.members = slice(first, first + len(plants))
+        self.at: list[tuple[int, int]] = []  # each plant's offsets in the u and o buffers
+        self.yx: list[tuple[slice, slice]] = []  # each plant's (y, x) within self.o
+        self.feed: list[tuple[int, slice]] = []  # (plant index, y within self.o) with feedthrough
+        u0, o0 = u_at, o_at
+        for i, p in enumerate(plants, start=first):
+            self.at.append((u_at, o_at))
+            y = slice(o_at - o0, o_at - o0 + p.ny)
+            self.yx.append((y, slice(y.stop, y.stop + p.nx)))
+            if p.has_feedthrough:
+                self.feed.append((i, y))
+            u_at += p.nu
+            o_at += p.ny + p.nx
+        self.u, self.o = slice(u0, u_at), slice(o0, o_at)
+
+
+class PlantBatch:
+    """Set-up plants stepped phase by phase, one C call per phase for the FmuPlants.
+
+    Per lock step, in the master's order: :meth:`get` (every plant's (y, x)), then
+    :meth:`set_inputs` (every plant's u; y again for the feedthrough plants), then
+    :meth:`do_step`. Each phase calls the plants in list order and makes, for every plant,
+    the calls its own methods make; consecutive FmuPlants go through the batched stepper in
+    one call, which stops at the first failing FMU. That plant then raises the
+    :class:`~bipform.agents.errors.ParticipantError` it raises on its own (participant, call,
+    step, the FMU's log) and the plants after it are not called. Any other plant, and an
+    FmuPlant subclass that overrides the hot loop, is called through its own methods.
+
+    Parameters
+    ----------
+    plants : the plants, after ``setup()``, in the master's order (the leader first); the
+        batch holds their FMU handles, so it is used until they terminate, not after.
+    native : True (default): the FmuPlants go through the batched stepper, unless
+        ``$BIPFORM_NATIVE_BATCH=0`` or it cannot be built (then a RuntimeWarning says why);
+        False: every plant is called one by one.
+    """
+
+    def __init__(self, plants: Sequence[Plant], *, native: bool = True) -> None:
+        self.plants = list(plants)
+        lib = _batch_library() if native and any(map(_batchable, self.plants)) else None
+        #: whether the FmuPlants go through the batched stepper
+        self.native = lib is not None
+        self._parts: list[_Run | tuple[int, Plant]] = []
+        batched: list[FmuPlant] = []
+        u_at = o_at = 0
+        for fast, group in itertools.groupby(
+            enumerate(self.plants), key=lambda ip: self.native and _batchable(ip[1])
+        ):
+            members = list(group)
+            if not fast:
+                self._parts += members
+                continue
+            run_plants = [cast(FmuPlant, p) for _, p in members]
+            run = _Run(members[0][0], len(batched), run_plants, u_at, o_at)
+            self._parts.append(run)
+            batched += run_plants
+            u_at, o_at = run.u.stop, run.o.stop
+        self._u = np.zeros(u_at)
+        self._o = np.zeros(o_at)
+        self._entries = (_BatchPlant * len(batched))(*(p._batch_entry() for p in batched))
+        offsets = [at for part in self._parts if isinstance(part, _Run) for at in part.at]
+        for e, (u, o) in zip(self._entries, offsets):
+            e.u = self._u.ctypes.data + u * self._u.itemsize
+            e.o = self._o.ctypes.data + o * self._o.itemsize
+        self._batched = batched
+        self._lib: Any = lib
+        self._failure = _BatchFailure()
+        self._args = (ctypes.addressof(self._entries), ctypes.addressof(self._failure))
+        self._ys: list[np.ndarray] = []  # y of every plant at the last get()
+        self._k: int | None = None  # steps done by the batch (None: the plants' own count)
+
+    def get(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Every plant's (y, x) now (new arrays)."""
+        ys: list[np.ndarray] = []
+        xs: list[np.ndarray] = []
+        for part in self._parts:
+            if isinstance(part, _Run):
+                self._native(self._lib.bipform_batch_get, part)
+                o = self._o[part.o].copy()
+                ys += [o[y] for y, _ in part.yx]
+                xs += [o[x] for _, x in part.yx]
+            else:
+                y, x = part[1].get()
+                ys.append(y)
+                xs.append(x)
+        self._ys = ys
+        return list(zip(ys, xs))
+
+    def set_inputs(self, us: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """Set every plant's input ``us[i]`` (empty for a plant without inputs).
+
+        Returns every plant's y now: read again for the feedthrough plants, the one of the last
+        :meth:`get` for the others.
+        """
+        ys = list(self._ys)
+        for part in self._parts:
+            if isinstance(part, _Run):
+                if part.u.stop > part.u.start:
+                    np.concatenate(us[part.members], out=self._u[part.u])
+                self._native(self._lib.bipform_batch_set, part)
+                if part.feed:
+                    o = self._o[part.o].copy()
+                    for i, y in part.feed:
+                        ys[i] = o[y]
+            else:
+                i, p = part
+                p.set_inputs(us[i])
+                if p.has_feedthrough:
+                    ys[i] = p.get_outputs()
+        return ys
+
+    def do_step(self, k: int) -> None:
+        """Advance every plant from k*Ts to (k+1)*Ts."""
+        for part in self._parts:
+            if isinstance(part, _Run):
+                self._native(self._lib.bipform_batch_do_step, part, k)
+            else:
+                part[1].do_step(k)
+        self._k = k + 1
+
+    def _native(self, phase: Any, run: _Run, *step: int) -> None:
+        """One phase of the batched stepper on ``run``: the first failing FMU raises its error."""
+        entries, failure = self._args
+        if phase(entries, run.lo, run.hi, *step, failure):
+            f = self._failure
+            plant = self._batched[int(f.index)]
+            plant._fail(_BATCH_CALLS[f.call], f.status, step[0] if step else self._k)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bipform.orchestrator.master as master
 import numpy as np
 import pytest
 from bipform.agents.design import design
@@ -9,7 +10,7 @@ from bipform.agents.errors import ParticipantError
 from bipform.agents.generate import generate_scenario
 from bipform.agents.refsim import simulate
 from bipform.orchestrator.master import CertificateError, build_plants, run
-from bipform.orchestrator.plants import FmuPlant
+from bipform.orchestrator.plants import FmuPlant, PlantBatch
 
 pytestmark = pytest.mark.fmu
 
@@ -175,3 +176,244 @@ def test_fmu_error_at_step_40_leaves_a_readable_log_of_steps_0_to_39(paper, tmp_
     rep = verify_log(path)
     assert rep.complete_up_to == 39
     assert not rep["run_status"].passed
+
+
+# -- the batched stepper (PlantBatch) against per-plant calls ---------------------------------
+
+
+def both_ways(monkeypatch, go):
+    """``go()`` (one run) with the batched stepper, then with per-plant calls."""
+    natives = []
+
+    class Spy(PlantBatch):
+        def __init__(self, plants, **kwargs):
+            super().__init__(plants, **kwargs)
+            natives.append(self.native)
+
+    monkeypatch.setattr(master, "PlantBatch", Spy)
+    out = []
+    for env in ("1", "0"):
+        monkeypatch.setenv("BIPFORM_NATIVE_BATCH", env)
+        out.append(go())
+    assert natives == [True, False]
+    return out
+
+
+def bits(v):
+    v = np.asarray(v)
+    return v.dtype.str, v.shape, v.tobytes()
+
+
+def assert_same_records(a, b):
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b):
+        assert ra.k == rb.k and bits(ra.r) == bits(rb.r)
+        for key in ("x", "y", "u", "eta", "e", "xhat"):
+            va, vb = getattr(ra, key), getattr(rb, key)
+            assert (va is None) == (vb is None), key
+            if va is not None:
+                assert [bits(v) for v in va] == [bits(v) for v in vb], (ra.k, key)
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+@pytest.mark.parametrize("case", ["paper-state", "paper-output", "N24-state", "N24-output"])
+def test_batched_run_equals_per_plant_run_bit_for_bit(paper, case, fmi, tmp_path, monkeypatch):
+    name, law = case.split("-")
+    if name == "paper":
+        sc = paper
+    else:
+        sc = generate_scenario(24, seed=3, feedthrough=3, law=law)
+        assert any(np.any(f.D != 0) for f in sc.followers)
+
+    def go():
+        rec = Recorder()
+        res = run(sc, law=law, steps=100, observers=[rec], fmu_dir=tmp_path, fmi_version=fmi)
+        assert res.status == "ok", res.error
+        return res, rec
+
+    (ra, a), (rb, b) = both_ways(monkeypatch, go)
+    assert_same_records(a.records, b.records)
+    assert ra.max_error_final == rb.max_error_final and ra.converged == rb.converged
+
+
+class AtStep:
+    """An observer that does ``action()`` once step ``k`` is complete (fault injection)."""
+
+    def __init__(self, k, action):
+        self.k, self.action = k, action
+
+    def start(self, info):
+        pass
+
+    def step_complete(self, k, rec):
+        if k == self.k:
+            self.action()
+
+    def finish(self, result):
+        pass
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_fmu_failing_doStep_in_the_batch_raises_the_per_plant_error(
+    paper, fmi, tmp_path, monkeypatch
+):
+    from bipform.orchestrator.mcaplog import McapLogger, read_log
+
+    def go():
+        parts = build_plants(paper, tmp_path / "fmus", fmi_version=fmi)
+        p = parts.followers[2]
+        saved = []
+        # rewound after step 39 to its state after step 9: doStep(40 Ts) is at the wrong time
+        keep = AtStep(9, lambda: saved.append(p.save_state()))
+        rewind = AtStep(39, lambda: p.restore_state(saved[0], 10))
+        rec = Recorder()
+        log = tmp_path / f"run-{len(list(tmp_path.glob('*.mcap')))}.mcap"
+        res = run(
+            paper,
+            steps=100,
+            observers=[keep, rewind, rec, McapLogger(log)],
+            participants=parts,
+        )
+        return res, rec, read_log(log)
+
+    (ra, a, la), (rb, b, lb) = both_ways(monkeypatch, go)
+    assert ra.status == rb.status == "error"
+    assert ra.error == rb.error
+    assert ra.error.startswith("vehicle3: doStep failed at step 40 (status ERROR); FMU log: ")
+    assert ra.completed == rb.completed == 40
+    assert_same_records(a.records, b.records)
+    assert len(a.records) == 40
+    for log in (la, lb):
+        assert log.complete_steps() == 40 and "vehicle3" in log.result["error"]
+
+
+def test_fmu_failing_set_inputs_in_the_batch_names_the_step(paper, tmp_path, monkeypatch):
+    def go():
+        parts = build_plants(paper, tmp_path)
+        p = parts.followers[1]
+        # a terminated FMU refuses new inputs: the set phase of step 40 fails
+        rec = Recorder()
+        res = run(
+            paper,
+            steps=100,
+            observers=[AtStep(39, lambda: p._slave.terminate()), rec],
+            participants=parts,
+        )
+        return res, rec
+
+    (ra, a), (rb, b) = both_ways(monkeypatch, go)
+    assert ra.error == rb.error
+    assert ra.error.startswith("vehicle2: set inputs failed at step 40 (status ERROR); FMU log: ")
+    assert ra.completed == 40 and len(a.records) == 40
+    assert_same_records(a.records, b.records)
+
+
+def test_without_a_compiler_the_plants_are_stepped_one_by_one(paper, tmp_path, monkeypatch):
+    import warnings
+
+    native, fallback = Recorder(), Recorder()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning while the stepper can be built
+        res = run(paper, steps=80, observers=[native], fmu_dir=tmp_path)
+    assert res.status == "ok", res.error
+    parts = build_plants(paper, tmp_path)  # the FMUs are built while there is a compiler
+    monkeypatch.setenv("CC", "/nonexistent/bin/cc")
+    monkeypatch.setenv("BIPFORM_FMU_CACHE", str(tmp_path / "empty-cache"))
+    with pytest.warns(RuntimeWarning, match="no batched stepper.*not found.*one by one"):
+        res = run(paper, steps=80, observers=[fallback], participants=parts)
+    assert res.status == "ok", res.error
+    assert_same_records(native.records, fallback.records)
+    plants = [parts.leader, *parts.followers]
+    with pytest.warns(RuntimeWarning, match="no batched stepper"):
+        assert not PlantBatch(plants).native
+    assert not PlantBatch(plants, native=False).native  # forced off: no compiler needed
+
+
+class NumpyPlant:
+    """A follower without an FMU (its matrices in numpy) that logs the calls it gets."""
+
+    def __init__(self, f):
+        self.name = f.name
+        self.A, self.B, self.C, self.D = f.A, f.B, f.C, f.D
+        self.x = np.array(f.x0, dtype=float)
+        self.u = np.zeros(f.m)
+        self.has_feedthrough = bool(np.any(f.D != 0))
+        self.calls = []
+
+    def setup(self):
+        pass
+
+    def set_inputs(self, u):
+        self.calls.append("set_inputs")
+        self.u = np.asarray(u, dtype=float)
+
+    def get(self):
+        self.calls.append("get")
+        return self.C @ self.x + self.D @ self.u, self.x.copy()
+
+    def get_outputs(self):
+        self.calls.append("get_outputs")
+        return self.C @ self.x + self.D @ self.u
+
+    def do_step(self, k):
+        self.calls.append(f"do_step {k}")
+        self.x = self.A @ self.x + self.B @ self.u
+
+    def terminate(self):
+        pass
+
+
+@pytest.mark.parametrize("law", ["state", "output"])
+def test_mixed_batch_with_a_plant_without_fmu(law, tmp_path, monkeypatch):
+    sc = generate_scenario(6, seed=3, feedthrough=2, law=law)
+    odd = next(i for i, f in enumerate(sc.followers) if np.any(f.D != 0))
+    assert 0 < odd < len(sc.followers) - 1  # the batch is: FMUs, this plant, FMUs
+    numpy_plants = []
+
+    def go():
+        parts = build_plants(sc, tmp_path)
+        numpy_plants.append(NumpyPlant(sc.followers[odd]))
+        parts.followers[odd] = numpy_plants[-1]
+        rec = Recorder()
+        res = run(sc, steps=60, observers=[rec], participants=parts)
+        assert res.status == "ok", res.error
+        return rec
+
+    a, b = both_ways(monkeypatch, go)
+    assert_same_records(a.records, b.records)
+    for p in numpy_plants:  # its own calls, once each per step, in the master's order
+        assert p.calls == [
+            c for k in range(60) for c in ["get", "set_inputs", "get_outputs", f"do_step {k}"]
+        ]
+
+
+def test_a_failing_plant_stops_the_batch_in_plant_order(paper, tmp_path):
+    class Failing(NumpyPlant):
+        def do_step(self, k):
+            if k == 3:
+                raise ParticipantError(f"{self.name}: doStep failed at step {k}")
+            super().do_step(k)
+
+    parts = build_plants(paper, tmp_path)
+    fol = parts.followers
+    plants = [parts.leader, fol[0], Failing(paper.followers[1]), *fol[2:]]
+    for p in plants:
+        p.setup()
+    try:
+        batch = PlantBatch(plants)
+        assert batch.native
+        us = [np.zeros(0), *(np.zeros(f.m) for f in paper.followers)]
+        for k in range(4):
+            batch.get()
+            batch.set_inputs(us)
+            if k < 3:
+                batch.do_step(k)
+        with pytest.raises(ParticipantError, match="vehicle2: doStep failed at step 3"):
+            batch.do_step(3)
+        # the FMUs before it took step 3, those after it did not
+        with pytest.raises(ParticipantError, match="vehicle1: doStep failed at step 3"):
+            fol[0].do_step(3)
+        fol[2].do_step(3)
+    finally:
+        for p in plants:
+            p.terminate()

@@ -845,3 +845,37 @@ def test_no_compiler_on_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
     with pytest.raises(FmuBuildError, match="no C compiler"):
         build_small(tmp_path / "x.fmu", tmp_path / "fresh-cache")
+
+
+# --------------------------------------------------------------------------------------------
+# the batched stepper's library (PlantBatch: tests/test_cosim.py)
+# --------------------------------------------------------------------------------------------
+
+
+def test_batch_library_is_compiled_once_into_the_cache(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cache = tmp_path / "cache"
+    before = compile_count()
+    lib = builder.build_batch_library(cache)
+    assert compile_count() == before + 1 and lib.parent == cache and lib.is_file()
+    assert builder.build_batch_library(cache) == lib
+    assert compile_count() == before + 1  # cache hit
+    # the cached library needs no compiler; an empty cache does
+    monkeypatch.setenv("CC", "/nonexistent/bin/cc")
+    assert builder.build_batch_library(cache) == lib
+    with pytest.raises(FmuBuildError, match="not found"):
+        builder.build_batch_library(tmp_path / "fresh-cache")
+    monkeypatch.setenv("CC", "/bin/false")
+    with pytest.raises(FmuBuildError, match="compiling the batched stepper failed"):
+        builder.build_batch_library(tmp_path / "fresh-cache")
+    monkeypatch.delenv("CC")
+    monkeypatch.setenv("BIPFORM_FMU_CACHE", str(cache))
+    assert builder.build_batch_library() == lib
+
+
+def test_batch_library_needs_a_writable_cache(tmp_path: Path) -> None:
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    with pytest.raises(FmuBuildError, match="cannot write the batched stepper to the cache"):
+        builder.build_batch_library(not_a_dir)
