@@ -48,13 +48,23 @@ Attachments: the spec file (name = the spec's file name, ``application/toml``) a
 
 Chunks and crash safety
 -----------------------
-Messages go into zstd-compressed chunks (lz4 and none are available too; the ``mcap``
-package depends on ``zstandard`` and ``lz4``). A chunk always ends at a step boundary: after
-step k the logger closes the chunk and flushes the file when the chunk holds
+Messages go into zstd-compressed chunks (lz4 and none are available too; ``zstandard`` and
+``lz4`` come with the ``mcap`` package, which reads the logs). A chunk always ends at a step
+boundary: after step k the logger closes the chunk and flushes the file when the chunk holds
 ``chunk_size`` bytes (uncompressed, default 128 KiB, about 30 steps of the paper's six-agent
 example) or ``flush_interval`` seconds have passed since the last flush (default 1 s). A
 process killed with SIGKILL therefore leaves a file whose complete chunks hold whole steps;
 :func:`read_log` reads it and says ``truncated=True``.
+
+Cost
+----
+The file is written by :class:`~bipform.orchestrator.mcapwrite.McapWriter`, one batch of
+messages per step. A step's payloads come from one template prepared at ``start``, filled
+by a single ``%`` with the ``repr`` of the step's values (the text of a value seen in a
+recent step is reused), so the text is exactly what ``json.dumps`` writes and the number
+of Python operations per step does not grow with the number of messages. Steps with a
+non-finite value or a vector that is not a float64 array of the channel's size go through
+the general encoder (one ``json.dumps`` per message), which gives the same bytes.
 """
 
 from __future__ import annotations
@@ -70,6 +80,8 @@ import threading
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import chain, compress, starmap
+from operator import attrgetter, not_
 from pathlib import Path
 from typing import Any
 
@@ -77,10 +89,10 @@ import numpy as np
 from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, IndexType, Writer
 
 from ..agents.errors import BipformError
 from ..agents.model import Scenario
+from .mcapwrite import COMPRESSIONS, McapWriter, SealedChunk
 from .observers import RunInfo, RunResult, StepRecord
 
 __all__ = [
@@ -108,11 +120,14 @@ _OP_FOOTER = 0x02
 _OP_DATA_END = 0x0F
 # header, schema, channel, message, chunk, attachment, metadata
 _DECODED = frozenset({0x01, 0x03, 0x04, 0x05, 0x06, 0x09, 0x0C})
-_COMPRESSION = {
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-    "none": CompressionType.NONE,
-}
+# Step templates: payloads are separated by NUL and start with the head mark (replaced by
+# the step's '{"k":..,"t":..,"value":'); neither character occurs in the JSON text.
+_SEP = "\0"
+_HEAD = "\1"
+_REPR_CACHE = 4096  # float texts kept between steps
+_tolist = np.ndarray.tolist
+_dtype = attrgetter("dtype")
+_FLOAT64 = {np.dtype(np.float64)}
 
 
 class LogError(BipformError, ValueError):
@@ -314,9 +329,12 @@ class McapLogger:
         slow run's log stays fresh on disk; ``None`` disables it.
     fsync : also ``os.fsync`` at every chunk boundary (survives power loss, not only SIGKILL).
     message_index : write MCAP message indexes (``True``: what seeking readers prefer).
-    threaded : encode and write in a background thread, so the cost hides in the time the
-        master waits for the controllers; ``finish`` drains the queue first. Steps are still
-        written in order; an error in the writer thread surfaces at the next call.
+    threaded : write the chunks in a background thread: compressing, checksumming, writing
+        and syncing a chunk (zstd, CRC-32 and file I/O release the GIL) overlap the run.
+        Messages are encoded on the caller's thread: that work holds the GIL wherever it
+        runs, and handing every step to a thread only adds GIL hand-offs. ``finish`` waits
+        for the thread first; an error in it surfaces at the next call. A crash loses the
+        open chunk and at most the two closed chunks not yet written.
     """
 
     def __init__(
@@ -330,9 +348,9 @@ class McapLogger:
         message_index: bool = True,
         threaded: bool = False,
     ) -> None:
-        if compression not in _COMPRESSION:
+        if compression not in COMPRESSIONS:
             raise LogError(
-                f"compression: expected one of {sorted(_COMPRESSION)}, got {compression!r}"
+                f"compression: expected one of {sorted(COMPRESSIONS)}, got {compression!r}"
             )
         if chunk_size <= 0:
             raise LogError(f"chunk_size: expected a positive byte count, got {chunk_size}")
@@ -343,9 +361,17 @@ class McapLogger:
         self.fsync = fsync
         self.message_index = message_index
         self._file: io.BufferedWriter | None = None
-        self._writer: Writer | None = None
+        self._writer: McapWriter | None = None
         self._info: RunInfo | None = None
-        self._channels: dict[str, int] = {}
+        # the step template and what fills it (see _start and _templated_payloads)
+        self._channel_ids: list[int] = []
+        self._sizes: list[int] = []  # values per vector message, in message order
+        self._errors_at: list[int] = []  # which vectors are e_1..e_N
+        self._template = ""
+        self._slots: list[int] = []
+        self._reprs: dict[float, str] = {}
+        self._state_law = True
+        self._N = 0
         self._next_k = 0
         self._chunk_bytes = 0
         self._last_flush = 0.0
@@ -353,10 +379,9 @@ class McapLogger:
         self._Cr = np.zeros((0, 0))
         self.bytes_written = 0
         self.threaded = threaded
-        self._queue: queue.SimpleQueue | None = None
+        self._queue: queue.Queue[SealedChunk | None] = queue.Queue(maxsize=2)
         self._thread: threading.Thread | None = None
         self._thread_error: BaseException | None = None
-        self._queued_k = 0
 
     # -- context manager ------------------------------------------------------------------
     def __enter__(self) -> McapLogger:
@@ -399,12 +424,9 @@ class McapLogger:
         assert self._file is not None
         self._info = info
         sc = info.scenario
-        index = IndexType.ALL if self.message_index else IndexType.ALL & ~IndexType.MESSAGE
-        self._writer = w = Writer(
-            self._file,
-            chunk_size=2**62,  # chunks are closed by this class, at step boundaries
-            compression=_COMPRESSION[self.compression],
-            index_types=index,
+        # chunks are closed by this class, at step boundaries
+        self._writer = w = McapWriter(
+            self._file, compression=self.compression, message_index=self.message_index
         )
         w.start(profile="", library=f"bipform/{_version('bipform')}")
         spec_file = Path(info.spec_path).name if info.spec_path else f"{sc.name}.toml"
@@ -439,13 +461,13 @@ class McapLogger:
         )
         w.add_metadata("bipform.design", {"json": _json_text(info.design.to_json())})
         w.add_metadata("bipform.versions", _versions(info.versions))
-        w.add_attachment(0, 0, spec_file, "application/toml", spec_bytes)
+        w.add_attachment(spec_file, "application/toml", spec_bytes)
         if info.fmus:
             fmus: dict[str, str] = {}
             for f in info.fmus:
                 name = f"fmu/{f.participant}/modelDescription.xml"
                 xml = f.model_description.encode("utf-8")
-                w.add_attachment(0, 0, name, "application/xml", xml)
+                w.add_attachment(name, "application/xml", xml)
                 fmus[f.participant] = _json_text(
                     {
                         "sha256": f.sha256,
@@ -463,129 +485,169 @@ class McapLogger:
 
         d = info.design.graph.d
         self._Cr = np.asarray(sc.leader.C, dtype=float)
+        self._state_law = info.law != "output"
+        self._N = sc.N
         schema_ids = {
             s: w.register_schema(_SCHEMA_NAMES[s], "jsonschema", _dumps(_schema(s)))
             for s in (*AGENT_SIGNALS, *LEADER_SIGNALS, "max_error")
         }
         sizes = {"r": sc.h, "y_r": sc.p}
+        bodies = []
         for topic in expected_topics(sc.N, info.law):
             i, s = parse_topic(topic)
             meta = {"signal": s}
             if i is not None:
                 f = sc.followers[i - 1]
-                meta.update(
-                    agent=str(i),
-                    name=f.name,
-                    d=repr(float(d[i - 1])),
-                    size=str({"x": f.n, "xhat": f.n, "u": f.m, "eta": sc.h}.get(s, f.p)),
-                )
+                size = {"x": f.n, "xhat": f.n, "u": f.m, "eta": sc.h}.get(s, f.p)
+                meta.update(agent=str(i), name=f.name, d=repr(float(d[i - 1])), size=str(size))
             else:
-                meta.update(agent="leader" if s != "max_error" else "", size=str(sizes.get(s, 1)))
+                size = sizes.get(s, 1)
+                meta.update(agent="leader" if s != "max_error" else "", size=str(size))
             sid = schema_ids["max_error" if topic == MAX_ERROR_TOPIC else s]
-            self._channels[topic] = w.register_channel(topic, "json", sid, meta)
-        self._flush(force_stream=True)
+            self._channel_ids.append(w.register_channel(topic, "json", sid, meta))
+            if topic == MAX_ERROR_TOPIC:
+                bodies.append("%s}")
+                continue
+            bodies.append("[" + ",".join(["%s"] * size) + ('],"norm":%s}' if s == "e" else "]}"))
+            if s == "e":
+                self._errors_at.append(len(self._sizes))
+            self._sizes.append(size)
+        self._template = _SEP.join(_HEAD + b for b in bodies)
+        # The template's %s in message order take the texts of: the vectors' values (texts
+        # 0..n-1, in message order), e_i's norm after e_i's values (text n + i - 1), and
+        # max_error last (text n + N); see _templated_payloads.
+        n = sum(self._sizes)
+        norms = iter(range(n, n + sc.N))
+        start = 0
+        for j, size in enumerate(self._sizes):
+            self._slots.extend(range(start, start + size))
+            start += size
+            if j in self._errors_at:
+                self._slots.append(next(norms))
+        self._slots.append(n + sc.N)
+        self._flush()
 
     def step_complete(self, k: int, rec: StepRecord) -> None:
         """Write every signal of step k (k must follow the previous step)."""
-        if not self.threaded:
-            self._write_step(k, rec)
-            return
         if self._thread_error is not None:
             raise LogError(f"{self.path}: the writer thread failed: {self._thread_error}")
-        if self._finished:
-            raise LogError(f"{self.path}: step_complete({k}) after finish()")
-        if k != self._queued_k:
-            raise LogError(f"{self.path}: step_complete got step {k}, expected {self._queued_k}")
-        self._queued_k += 1
-        if self._thread is None:
-            self._queue = queue.SimpleQueue()
-            self._thread = threading.Thread(target=self._drain, name="bipform-mcap", daemon=True)
-            self._thread.start()
-        assert self._queue is not None
-        self._queue.put((k, rec))
+        self._write_step(k, rec)
 
     def _drain(self) -> None:
-        assert self._queue is not None
         while True:
-            item = self._queue.get()
-            if item is None:
+            sealed = self._queue.get()
+            if sealed is None:
                 return
             if self._thread_error is None:
                 try:
-                    self._write_step(*item)
+                    self._write_chunk(sealed)
                 except BaseException as exc:  # noqa: BLE001 - reported at the next call
                     self._thread_error = exc
 
     def _stop_thread(self) -> None:
-        if self._thread is not None and self._queue is not None:
+        if self._thread is not None:
             self._queue.put(None)
             self._thread.join()
             self._thread = None
 
     def _write_step(self, k: int, rec: StepRecord) -> None:
-        if self._writer is None or self._info is None:
+        w, info = self._writer, self._info
+        if w is None or info is None:
             raise LogError(f"{self.path}: step_complete({k}) before start()")
         if self._finished:
             raise LogError(f"{self.path}: step_complete({k}) after finish()")
         if k != self._next_k:
             raise LogError(f"{self.path}: step_complete got step {k}, expected {self._next_k}")
-        info = self._info
+        if not self._state_law and rec.xhat is None:
+            raise LogError(f"{self.path}: step {k}: law (50) record without xhat")
         t_ns = info.time_ns(k)
         t = k * info.Ts
-        ch = self._channels
-        add = self._writer.add_message
-        nbytes = 0
-
-        head = f'{{"k":{k},"t":{t!r},"value":'
-        overhead = 31 + (16 if self.message_index else 0)
-        isfinite = math.isfinite
-
-        def put(topic: str, values: Any, extra: dict[str, Any] | None = None) -> list[float]:
-            # Plain-Python floats: numpy calls cost more than the encoding for short vectors.
-            nonlocal nbytes
-            if isinstance(values, np.ndarray):
-                lst = (values if values.ndim == 1 else values.reshape(-1)).tolist()
-            else:
-                lst = [float(v) for v in np.asarray(values, dtype=np.float64).reshape(-1)]
-            lst = [float(v) for v in lst] if lst and type(lst[0]) is not float else lst
-            norm = None if extra is None else extra.get("norm")
-            if (extra is None or (len(extra) == 1 and type(norm) is float)) and all(
-                map(isfinite, lst)
-            ):
-                # Same bytes as json.dumps: float repr is the shortest exact round trip.
-                tail = "]}" if norm is None else f'],"norm":{norm!r}}}'
-                data = (head + "[" + ",".join(map(repr, lst)) + tail).encode()
-            else:
-                val, bad = encode_values(np.array(lst, dtype=np.float64))
-                msg: dict[str, Any] = {"k": k, "t": t, "value": val}
-                if extra:
-                    msg.update(extra)
-                if bad:
-                    msg["nonfinite"] = bad
-                data = _dumps(msg)
-            nbytes += len(data) + overhead
-            add(ch[topic], t_ns, data, t_ns, k)
-            return lst
-
         r = np.asarray(rec.r, dtype=float)
-        put("/leader/r", r)
-        put("/leader/y_r", self._Cr @ r)
+        yr = self._Cr @ r
+        payloads = self._templated_payloads(f'{{"k":{k},"t":{t!r},"value":', r, yr, rec)
+        if payloads is None:
+            payloads = self._general_payloads(k, t, r, yr, rec)
+        w.add_messages(self._channel_ids, payloads, t_ns, t_ns, k)
+        self._next_k = k + 1
+        # uncompressed chunk growth: payloads, record framing, message index entries
+        framing = 31 + (16 if self.message_index else 0)
+        self._chunk_bytes += sum(map(len, payloads)) + len(payloads) * framing
+        now = time.monotonic()
+        if self._chunk_bytes >= self.chunk_size or (
+            self.flush_interval is not None and now - self._last_flush >= self.flush_interval
+        ):
+            self._flush()
+
+    def _agent_signals(self, rec: StepRecord) -> tuple[Sequence[Any], ...]:
+        """The per-agent signal lists of a record in writing order (x, y, u, eta, (xhat), e)."""
+        if self._state_law:
+            return rec.x, rec.y, rec.u, rec.eta, rec.e
+        return rec.x, rec.y, rec.u, rec.eta, rec.xhat, rec.e  # type: ignore[return-value]
+
+    def _templated_payloads(
+        self, head: str, r: np.ndarray, yr: np.ndarray, rec: StepRecord
+    ) -> list[bytes] | None:
+        """Every payload of the step from the step template, with a fixed number of Python
+        operations (the per-value work runs inside ``map``, ``set``, ``%`` and numpy).
+
+        None when the general encoder must take the step: a vector that is not a 1-d
+        float64 array of the channel's size, or a value (or e's norm) that is not finite.
+        """
+        try:
+            vectors = [r, yr, *chain.from_iterable(zip(*self._agent_signals(rec)))]
+            if set(map(_dtype, vectors)) != _FLOAT64:
+                return None
+            lists = [*map(_tolist, vectors)]
+            if list(map(len, lists)) != self._sizes:
+                return None
+            errors = list(map(lists.__getitem__, self._errors_at))
+            values = list(chain.from_iterable(lists))
+            values += starmap(math.hypot, errors)  # the norms
+            values.append(max(map(abs, chain.from_iterable(errors)), default=0.0))
+            if not math.isfinite(sum(values)):  # NaN, inf (or a sum overflowing)
+                return None
+        except (AttributeError, TypeError):  # not an array, 0-d, 2-d (nested lists)
+            return None
+        # repr is the shortest round-trip text, what json.dumps writes for a float. Values
+        # often repeat (within a step, from step to step): their texts are kept, except
+        # for zeros (0.0 == -0.0 as keys), which are formatted each time.
+        texts = self._reprs
+        if len(texts) > _REPR_CACHE:
+            texts.clear()
+        strs = list(map(texts.get, values))
+        if None in strs:
+            new = set(compress(values, map(not_, strs)))
+            new.discard(0.0)
+            texts.update(zip(new, map(repr, new)))
+            strs = list(map(texts.get, values))
+            j = -1
+            for _ in range(strs.count(None)):  # the zeros
+                j = strs.index(None, j + 1)
+                strs[j] = repr(values[j])
+        text = self._template.replace(_HEAD, head) % tuple(map(strs.__getitem__, self._slots))
+        return text.encode().split(_SEP.encode())
+
+    def _general_payloads(
+        self, k: int, t: float, r: np.ndarray, yr: np.ndarray, rec: StepRecord
+    ) -> list[bytes]:
+        """Every payload of the step, one ``json.dumps`` per message (any shape; non-finite
+        values as ``null`` plus ``nonfinite``)."""
+
+        def message(values: Any, **extra: Any) -> bytes:
+            val, bad = encode_values(values)
+            msg: dict[str, Any] = {"k": k, "t": t, "value": val, **extra}
+            if bad:
+                msg["nonfinite"] = bad
+            return _dumps(msg)
+
+        out = [message(r), message(yr)]
         worst = 0.0
-        state_law = info.law != "output"
-        if not state_law and rec.xhat is None:
-            raise LogError(f"{self.path}: step {k}: law (50) record without xhat")
-        for idx in range(info.scenario.N):
-            i = idx + 1
-            put(f"/agent/{i}/x", rec.x[idx])
-            put(f"/agent/{i}/y", rec.y[idx])
-            put(f"/agent/{i}/u", rec.u[idx])
-            put(f"/agent/{i}/eta", rec.eta[idx])
-            if not state_law:
-                put(f"/agent/{i}/xhat", rec.xhat[idx])  # type: ignore[index]
-            e = rec.e[idx]
-            el = (e.reshape(-1) if isinstance(e, np.ndarray) else np.asarray(e, float)).tolist()
+        *signals, errors = self._agent_signals(rec)
+        for idx in range(self._N):
+            out.extend(message(sig[idx]) for sig in signals)
+            el = np.asarray(errors[idx], dtype=np.float64).reshape(-1).tolist()
             norm = math.hypot(*el)
-            put(f"/agent/{i}/e", el, {"norm": norm if isfinite(norm) else None})
+            out.append(message(el, norm=norm if math.isfinite(norm) else None))
             m = max(map(abs, el)) if el else 0.0
             if math.isnan(m) or math.isnan(worst) or any(map(math.isnan, el)):
                 worst = math.nan
@@ -595,16 +657,8 @@ class McapLogger:
         msg: dict[str, Any] = {"k": k, "t": t, "value": scalar[0]}
         if bad:
             msg["nonfinite"] = bad
-        data = _dumps(msg)
-        nbytes += len(data) + overhead
-        add(ch[MAX_ERROR_TOPIC], t_ns, data, t_ns, k)
-        self._next_k = k + 1
-        self._chunk_bytes += nbytes
-        now = time.monotonic()
-        if self._chunk_bytes >= self.chunk_size or (
-            self.flush_interval is not None and now - self._last_flush >= self.flush_interval
-        ):
-            self._flush()
+        out.append(_dumps(msg))
+        return out
 
     def finish(self, result: RunResult) -> None:
         """Close the chunk, write ``bipform.result``, the summary and the footer; close."""
@@ -616,7 +670,7 @@ class McapLogger:
             self._close_file()
             return
         try:
-            self._writer.flush()
+            self._writer.close_chunk()
             self._writer.add_metadata(
                 "bipform.result",
                 {
@@ -644,16 +698,28 @@ class McapLogger:
         self.__exit__(None, None, None)
 
     # -- internals ------------------------------------------------------------------------
-    def _flush(self, force_stream: bool = False) -> None:
-        assert self._writer is not None and self._file is not None
-        self._writer.flush()  # closes the chunk (if it has messages) and flushes the stream
-        if force_stream:
-            self._file.flush()
-        if self.fsync:
-            os.fsync(self._file.fileno())
+    def _flush(self) -> None:
+        """Close the chunk: write it (here, or in the writer thread) and flush the file."""
+        assert self._writer is not None
+        sealed = self._writer.seal_chunk()  # None if it has no messages
         self._chunk_bytes = 0
         self._last_flush = time.monotonic()
-        self.bytes_written = self._file.tell()
+        if sealed is None or not self.threaded:
+            self._write_chunk(sealed)
+            return
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._drain, name="bipform-mcap", daemon=True)
+            self._thread.start()
+        self._queue.put(sealed)  # waits while two chunks are not yet written
+
+    def _write_chunk(self, sealed: SealedChunk | None) -> None:
+        assert self._writer is not None and self._file is not None
+        if sealed is not None:
+            self._writer.write_chunk(sealed)
+        self._file.flush()
+        if self.fsync:
+            os.fsync(self._file.fileno())
+        self.bytes_written = self._writer.position
 
     def _close_file(self) -> None:
         if self._file is not None:

@@ -1,7 +1,9 @@
-"""The MCAP recorder and reader: layout, exact floats, crash safety, truncated files."""
+"""The MCAP recorder and reader: layout, exact floats, crash safety, truncated files; the
+MCAP writer against the ``mcap`` package (same bytes, indexes and CRCs its readers accept)."""
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -9,6 +11,8 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
+import zlib
 
 import jsonschema
 import numpy as np
@@ -23,6 +27,7 @@ from bipform.orchestrator.mcaplog import (
     expected_topics,
     read_log,
 )
+from bipform.orchestrator.mcapwrite import McapWriter
 from bipform.orchestrator.observers import FmuInfo, RunResult, StepRecord
 from bipform.orchestrator.testing import (
     records_from_trajectory,
@@ -30,7 +35,10 @@ from bipform.orchestrator.testing import (
     truncate_log,
     write_refsim_log,
 )
-from mcap.reader import make_reader
+from mcap.reader import NonSeekingReader, SeekingReader, make_reader
+from mcap.records import Chunk, DataEnd, Footer, Message, MessageIndex, SummaryOffset
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
+from mcap.writer import CompressionType, IndexType, Writer
 
 STEPS = 60
 
@@ -354,3 +362,350 @@ def test_a_log_of_another_format_is_refused(tmp_path, paper):
     )
     with pytest.raises(LogError, match="log format '2'; this bipform reads log format 1"):
         read_log(dst)
+
+
+# ------------------------------------------------------------------------- the MCAP writer
+
+
+def _same_calls(w, ours: bool) -> None:
+    """One sequence of writer calls, for McapWriter (ours) and the mcap package's Writer.
+
+    Ours also seals some chunks and writes them only after the next step's messages went
+    into the new chunk (what the logger's writer thread does).
+    """
+    close = w.close_chunk if ours else w.flush
+    sealed = None
+    w.start(profile="bipform-test", library="lib/1")
+    w.add_metadata("first", {"a": "1", "unicode é": "ü"})
+    if ours:
+        w.add_attachment("spec.toml", "application/toml", b"x = 1\n", log_time=5, create_time=7)
+    else:
+        w.add_attachment(7, 5, "spec.toml", "application/toml", b"x = 1\n")
+    s1 = w.register_schema("S1", "jsonschema", b"{}")
+    s2 = w.register_schema("S2", "jsonschema", b'{"type":"object"}')
+    c1 = w.register_channel("/a", "json", s1, {"k": "v"})
+    c2 = w.register_channel("/b", "json", s2, {})
+    c3 = w.register_channel("/c", "json", 0)
+    close()  # no messages yet: nothing written, the schemas and channels wait
+    for k in range(60):
+        channels = (c2, c1, c3) if k % 7 else (c3, c1)  # changing sets and orders
+        payloads = [b'{"k":%d,"c":%d}' % (k, c) for c in channels]
+        if ours and k % 2:
+            w.add_messages(channels, payloads, 1000 * k, 1000 * k + 3, k)
+        else:
+            for c, data in zip(channels, payloads):
+                w.add_message(c, 1000 * k, data, 1000 * k + 3, k)
+        if sealed is not None:
+            w.write_chunk(sealed)
+            sealed = None
+        if k % 13 == 12:
+            if ours and k % 2:
+                sealed = w.seal_chunk()
+            else:
+                close()
+        if k == 30:
+            w.add_metadata("middle", {})  # outside the open chunk, which stays open
+    w.finish()
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+@pytest.mark.parametrize("message_index", [True, False])
+def test_writer_writes_the_bytes_of_the_mcap_package_writer(compression, message_index):
+    kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+    index = IndexType.ALL if message_index else IndexType.ALL & ~IndexType.MESSAGE
+    ref, ours = io.BytesIO(), io.BytesIO()
+    _same_calls(
+        Writer(
+            ref,
+            chunk_size=2**62,
+            compression=kinds[compression],
+            index_types=index,
+            enable_data_crcs=True,
+        ),
+        ours=False,
+    )
+    w = McapWriter(ours, compression=compression, message_index=message_index)
+    _same_calls(w, ours=True)
+    assert w.finished and w.position == len(ours.getvalue())
+    assert ours.getvalue() == ref.getvalue()
+
+
+def test_writer_refuses_misuse():
+    with pytest.raises(ValueError, match="compression"):
+        McapWriter(io.BytesIO(), compression="gzip")
+    w = McapWriter(io.BytesIO())
+    with pytest.raises(ValueError, match="start"):
+        w.register_schema("S", "jsonschema", b"{}")
+    w.start()
+    with pytest.raises(ValueError, match="twice"):
+        w.start()
+    with pytest.raises(ValueError, match="unknown schema id 3"):
+        w.register_channel("/a", "json", 3)
+    c = w.register_channel("/a", "json", 0)
+    with pytest.raises(ValueError, match="2 channel ids for 1 messages"):
+        w.add_messages([c, c], [b"{}"], 0, 0, 0)
+    w.finish()
+    with pytest.raises(ValueError, match="finished"):
+        w.add_message(c, 0, b"{}", 0)
+
+
+def _read_at(data: bytes, offset: int):
+    """The record that starts at ``offset`` (parsed by the mcap package)."""
+    return next(StreamReader(io.BytesIO(data[offset:]), skip_magic=True, emit_chunks=True).records)
+
+
+class _Pipe(io.RawIOBase):
+    """A non-seekable byte stream (what a pipe or socket gives a reader)."""
+
+    def __init__(self, data: bytes) -> None:
+        self._src = io.BytesIO(data)
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return False
+
+    def readinto(self, b) -> int:
+        chunk = self._src.read(len(b))
+        b[: len(chunk)] = chunk
+        return len(chunk)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"compression": "lz4", "chunk_size": 8192},
+        {"compression": "none", "message_index": False},
+    ],
+)
+def test_a_log_reads_with_the_mcap_readers_via_summary_and_as_a_stream(
+    tmp_path, paper_output, options
+):
+    path = write_refsim_log(tmp_path / "s.mcap", paper_output, steps=STEPS, **options)
+    data = path.read_bytes()
+    n_topics = len(expected_topics(6, "output"))
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        assert isinstance(reader, SeekingReader)
+        summary = reader.get_summary()
+        stats = summary.statistics
+        assert stats.message_count == STEPS * n_topics
+        assert (stats.schema_count, stats.channel_count) == (9, n_topics)
+        assert (stats.metadata_count, stats.attachment_count) == (5, 1)
+        assert stats.chunk_count == len(summary.chunk_indexes) >= 2
+        assert dict(stats.channel_message_counts) == {c: STEPS for c in range(1, n_topics + 1)}
+        assert (stats.message_start_time, stats.message_end_time) == (0, (STEPS - 1) * 10**8)
+        assert [c.topic for c in summary.channels.values()] == expected_topics(6, "output")
+        assert len(summary.schemas) == 9
+        indexed = [
+            (ch.topic, m.sequence, m.log_time, m.data) for _, ch, m in reader.iter_messages()
+        ]
+        assert [m.name for m in reader.iter_metadata()] == [
+            "bipform.run",
+            "bipform.scenario",
+            "bipform.design",
+            "bipform.versions",
+            "bipform.result",
+        ]
+        assert [a.name for a in reader.iter_attachments()] == ["paper_example_output.toml"]
+    assert len(indexed) == STEPS * n_topics
+    assert [(t, k) for t, k, _, _ in indexed[:n_topics]] == [
+        (t, 0) for t in expected_topics(6, "output")
+    ]
+
+    stream = make_reader(_Pipe(data), validate_crcs=True)
+    assert isinstance(stream, NonSeekingReader)
+    streamed = [(ch.topic, m.sequence, m.log_time, m.data) for _, ch, m in stream.iter_messages()]
+    assert streamed == indexed
+
+    # every CRC is there and right: chunks, Data End (file start to Data End), summary
+    records = list(StreamReader(io.BytesIO(data), validate_crcs=True, emit_chunks=True).records)
+    for rec in records:
+        if isinstance(rec, Chunk):
+            assert rec.uncompressed_crc != 0
+    ends = [r for r in records if isinstance(r, DataEnd)]
+    footer = records[-1]
+    assert isinstance(footer, Footer) and len(ends) == 1
+    data_end_at = summary.chunk_indexes[-1].chunk_start_offset  # then: indexes, result, Data End
+    data_end_at = data.rindex(
+        b"\x0f\x04\x00\x00\x00\x00\x00\x00\x00", data_end_at, footer.summary_start
+    )
+    assert data_end_at + 13 == footer.summary_start
+    assert ends[0].data_section_crc == zlib.crc32(data[:data_end_at])
+    footer_at = len(data) - 8 - 29
+    assert footer.summary_crc == zlib.crc32(data[footer.summary_start : footer_at + 25])
+
+    # the summary offsets cover the groups of the summary section, one per record kind
+    offsets = []
+    pos = footer.summary_offset_start
+    while pos < footer_at:
+        rec = _read_at(data, pos)
+        assert isinstance(rec, SummaryOffset)
+        offsets.append(rec)
+        pos += 9 + 17
+    assert [o.group_opcode for o in offsets] == [0x03, 0x04, 0x0B, 0x08, 0x0A, 0x0D]
+    assert offsets[0].group_start == footer.summary_start
+    for a, b in zip(offsets, offsets[1:]):
+        assert a.group_start + a.group_length == b.group_start
+    assert offsets[-1].group_start + offsets[-1].group_length == footer.summary_offset_start
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_message_indexes_point_at_their_messages(tmp_path, paper, compression):
+    path = write_refsim_log(
+        tmp_path / "i.mcap", paper, steps=STEPS, compression=compression, chunk_size=20_000
+    )
+    data = path.read_bytes()
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert len(summary.chunk_indexes) >= 3
+    n_topics = len(summary.channels)
+    seen = 0
+    for ci in summary.chunk_indexes:
+        chunk = _read_at(data, ci.chunk_start_offset)
+        assert isinstance(chunk, Chunk) and ci.compression == chunk.compression
+        assert ci.chunk_length == 9 + int.from_bytes(
+            data[ci.chunk_start_offset + 1 :][:8], "little"
+        )
+        stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+        raw = stream.read(size)
+        assert (ci.uncompressed_size, ci.compressed_size) == (size, len(chunk.data))
+        # the message indexes follow the chunk, one per channel, and fill message_index_length
+        first = ci.chunk_start_offset + ci.chunk_length
+        assert min(ci.message_index_offsets.values()) == first
+        assert list(ci.message_index_offsets) == list(range(1, n_topics + 1))
+        total = 0
+        steps = None
+        for cid, offset in ci.message_index_offsets.items():
+            index = _read_at(data, offset)
+            assert isinstance(index, MessageIndex) and index.channel_id == cid
+            total += 9 + 2 + 4 + 16 * len(index.records)
+            steps = steps or len(index.records)
+            assert len(index.records) == steps  # whole steps: every channel, same count
+            for log_time, at in index.records:
+                msg = _read_at(raw, at)
+                assert isinstance(msg, Message)
+                assert (msg.channel_id, msg.log_time) == (cid, log_time)
+                assert msg.sequence * 10**8 == log_time
+                assert json.loads(msg.data)["k"] == msg.sequence
+            assert ci.message_start_time <= index.records[0][0]
+            assert index.records[-1][0] == ci.message_end_time
+        assert total == ci.message_index_length
+        seen += steps
+    assert seen == STEPS
+
+
+def test_a_cut_file_keeps_exactly_the_complete_chunks(tmp_path, paper):
+    path = write_refsim_log(tmp_path / "c.mcap", paper, steps=STEPS, chunk_size=20_000)
+    with open(path, "rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes
+    Ts_ns = 10**8
+    before = 0
+    for ci in chunks:
+        end = ci.chunk_start_offset + ci.chunk_length
+        after = ci.message_end_time // Ts_ns + 1
+        for cut, steps in ((end - 1, before), (end, after), (end + ci.message_index_length, after)):
+            log = read_log(truncate_log(path, tmp_path / f"cut{cut}.mcap", keep=cut))
+            assert log.truncated and log.complete_steps() == steps, (cut, steps)
+        before = after
+    assert before == STEPS
+
+
+def _reference_payload(k: int, t: float, values, norm=None, *, scalar: bool = False) -> bytes:
+    """specs/log.md section 3, directly: json.dumps of the message object."""
+    vals = np.asarray(values, dtype=np.float64).reshape(-1)
+    value = [float(v) if math.isfinite(v) else None for v in vals]
+    bad = {
+        str(j): "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
+        for j, v in enumerate(vals.tolist())
+        if not math.isfinite(v)
+    }
+    msg = {"k": k, "t": t, "value": value[0] if scalar else value}
+    if norm is not None:
+        msg["norm"] = norm if math.isfinite(norm) else None
+    if bad:
+        msg["nonfinite"] = bad
+    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+
+
+@pytest.mark.parametrize("threaded, repr_cache", [(False, 4096), (True, 4096), (False, 40)])
+def test_every_payload_is_the_json_the_format_defines(
+    tmp_path, paper_output, monkeypatch, threaded, repr_cache
+):
+    from bipform.orchestrator import mcaplog
+
+    monkeypatch.setattr(mcaplog, "_REPR_CACHE", repr_cache)  # 40: cleared at every step
+    d = design(paper_output)
+    K = 12
+    recs = records_from_trajectory(paper_output, d, simulate(paper_output, d, K))
+
+    def edit(k, **fields):
+        rec = recs[k]
+        recs[k] = StepRecord(**{**rec.__dict__, **fields})
+
+    x = [v.copy() for v in recs[3].x]
+    x[0][:] = [np.nan, np.inf, -np.inf, 1e-300]
+    edit(3, x=x)
+    edit(4, e=[np.array([1.7e308, 1.7e308])] + recs[4].e[1:])  # finite entries, norm inf
+    edit(8, e=recs[8].e[:1] + [np.array([1e308, 1e308])] + recs[8].e[2:])  # sum overflows
+    edit(5, e=[np.array([-0.0, 0.0])] * 6, u=[v.astype(np.float32) for v in recs[5].u])
+    edit(6, r=recs[6].r.reshape(-1, 1), x=[v.tolist() for v in recs[6].x])  # other shapes
+    edit(7, eta=[v.astype(np.int64) for v in recs[7].eta])
+    path = tmp_path / "p.mcap"
+    with McapLogger(path, threaded=threaded) as lg:
+        lg.start(refsim_run_info(paper_output, d, steps=K))
+        for rec in recs:
+            lg.step_complete(rec.k, rec)
+        lg.finish(RunResult("ok", K))
+    got: dict[tuple[str, int], bytes] = {}
+    with open(path, "rb") as fh:
+        for _, ch, m in make_reader(fh, validate_crcs=True).iter_messages():
+            got[ch.topic, m.sequence] = m.data
+    assert len(got) == K * 39
+    Cr = paper_output.leader.C
+    for rec in recs:
+        k, t = rec.k, rec.k * paper_output.run.Ts
+        r = np.asarray(rec.r, dtype=float).reshape(-1)
+        want = {"/leader/r": _reference_payload(k, t, r)}
+        want["/leader/y_r"] = _reference_payload(k, t, Cr @ r)
+        for i in range(1, 7):
+            for s in ("x", "y", "u", "eta", "xhat"):
+                want[f"/agent/{i}/{s}"] = _reference_payload(k, t, getattr(rec, s)[i - 1])
+            e = np.asarray(rec.e[i - 1], dtype=float)
+            want[f"/agent/{i}/e"] = _reference_payload(k, t, e, math.hypot(*e.tolist()))
+        worst = np.max(np.abs(np.concatenate(rec.e)))
+        want["/formation/max_error"] = _reference_payload(k, t, [worst], scalar=True)
+        for topic, payload in want.items():
+            assert got[topic, k] == payload, (topic, k)
+    log = read_log(path)
+    assert np.array_equal(log.agent(1, "x")[3], x[0], equal_nan=True)
+    assert log.channels["/agent/1/e"].extra["norm"][4] is None
+    assert math.copysign(1.0, log.agent(2, "e")[5, 0]) == -1.0
+
+
+def test_a_failing_writer_thread_is_reported_at_the_next_step(tmp_path, paper, monkeypatch):
+    d = design(paper)
+    recs = records_from_trajectory(paper, d, simulate(paper, d, 30))
+    failed = []
+
+    def write_chunk(self, sealed):
+        failed.append(sealed)
+        raise OSError(28, "No space left on device")
+
+    path = tmp_path / "t.mcap"
+    lg = McapLogger(path, threaded=True, chunk_size=4096)
+    lg.start(refsim_run_info(paper, d, steps=30))
+    monkeypatch.setattr(McapWriter, "write_chunk", write_chunk)
+    with pytest.raises(LogError, match="writer thread failed: .*No space left"):
+        for rec in recs:
+            lg.step_complete(rec.k, rec)
+            while failed and lg._thread_error is None:  # give the thread time to report
+                time.sleep(0.001)
+    assert failed and lg.steps_logged < 30
+    monkeypatch.undo()
+    lg.finish(RunResult("error", lg.steps_logged, error="disk full"))
+    log = read_log(path)  # the chunk that failed is missing; the file is still whole
+    assert not log.truncated and log.result["status"] == "error"
+    assert log.complete_steps() < lg.steps_logged
