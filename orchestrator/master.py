@@ -8,6 +8,10 @@ One step k (ARCHITECTURE.md):
 3. set u_i(k) on every follower; read y_i(k) (after the input: direct feedthrough exact);
 4. doStep on every FMU (k*Ts -> (k+1)*Ts);
 5. the step is complete: ``observer.step_complete(k, record)`` (MCAP log, progress bar).
+   The observers get step k while the controllers work on step k + 1: the transport calls
+   them (``exchange(..., meanwhile=...)``) once step k + 1's messages are out, so the log's
+   CPU time overlaps the controllers' instead of lengthening the lock-step; the last step,
+   and the last complete one of a failed run, are handed over before the observers finish.
 
 Steps 1, 3 and 4 are phases of a :class:`~bipform.orchestrator.plants.PlantBatch` over the
 leader and the followers: one call into the compiled stepper serves every local FMU.
@@ -256,6 +260,14 @@ def run(
     deltas = [f.delta for f in scenario.followers]
     leader, fol = participants.leader, participants.followers
     started: list[Observer] = []
+    pending: list[StepRecord] = []  # the complete step the observers have not had yet
+
+    def complete() -> None:
+        while pending:
+            rec = pending.pop(0)
+            for ob in started:
+                ob.step_complete(rec.k, rec)
+
     result = RunResult(status="error", completed=0)
     k = 0
     t0 = time.perf_counter()
@@ -279,7 +291,7 @@ def run(
         for k in range(K):
             (_, r), *pre = plants.get()
             meas = [x for _, x in pre] if state_law else y_prev
-            replies = transport.exchange(k, r, meas)
+            replies = transport.exchange(k, r, meas, meanwhile=complete)
             _, *ys = plants.set_inputs([no_input, *(rep.u for rep in replies)])
             yr = Cr @ r
             e = [y - di * yr - de for y, di, de in zip(ys, d, deltas)]
@@ -294,10 +306,10 @@ def run(
                 xhat=None if state_law else [rep.xhat for rep in replies],  # type: ignore[misc]
                 e=e,
             )
-            for ob in started:
-                ob.step_complete(k, rec)
+            pending.append(rec)
             y_prev = list[np.ndarray | None](ys)
             last_e = e
+        complete()
         k = K
         result.status = "ok"
         if last_e is not None:
@@ -310,6 +322,12 @@ def run(
     except Exception as exc:  # an unexpected failure still finishes the log
         result.error = f"step {k}: {type(exc).__name__}: {exc}"
     finally:
+        try:
+            complete()  # a failed run: its last complete step
+        except Exception as exc:  # noqa: BLE001 - the run's own error comes first
+            if result.error is None:
+                result.status = "error"
+                result.error = f"{type(exc).__name__}: {exc}"
         elapsed = time.perf_counter() - t0
         result.completed = k
         result.steps_per_second = k / elapsed if elapsed > 0 else None

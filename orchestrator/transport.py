@@ -18,7 +18,7 @@ is :mod:`bipform.orchestrator.zenoh_transport`.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -53,8 +53,19 @@ class ControllerTransport(Protocol):
     def start(self, setup: RunSetup) -> None: ...
 
     def exchange(
-        self, k: int, r: np.ndarray, meas: Sequence[np.ndarray | None]
-    ) -> Sequence[AgentReply]: ...
+        self,
+        k: int,
+        r: np.ndarray,
+        meas: Sequence[np.ndarray | None],
+        meanwhile: Callable[[], None] | None = None,
+    ) -> Sequence[AgentReply]:
+        """u_i(k), eta_i(k) (, xhat_i(k)) of every controller, in configuration order.
+
+        ``meanwhile`` is called once, after step k's messages are out and before the replies
+        are awaited (a transport that does not wait calls it first); what it raises
+        propagates.
+        """
+        ...
 
     def stats(self) -> dict[str, Any]: ...
 
@@ -74,8 +85,14 @@ class LocalTransport:
         self._ctls = [AgentController(c) for c in setup.configs]
 
     def exchange(
-        self, k: int, r: np.ndarray, meas: Sequence[np.ndarray | None]
+        self,
+        k: int,
+        r: np.ndarray,
+        meas: Sequence[np.ndarray | None],
+        meanwhile: Callable[[], None] | None = None,
     ) -> list[AgentReply]:
+        if meanwhile is not None:
+            meanwhile()
         replies = []
         for ctl, mi in zip(self._ctls, meas):
             u = ctl.control(k, mi)

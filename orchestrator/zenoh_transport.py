@@ -1207,8 +1207,14 @@ class ZenohTransport:
         self._failed = self._failed or reason
 
     def exchange(
-        self, k: int, r: np.ndarray, meas: Sequence[np.ndarray | None]
+        self,
+        k: int,
+        r: np.ndarray,
+        meas: Sequence[np.ndarray | None],
+        meanwhile: Callable[[], None] | None = None,
     ) -> list[AgentReply]:
+        """Put r(k) and every MEAS(k), call ``meanwhile`` (the master hands step k-1 to its
+        observers there), then collect every agent's U(k)."""
         if not self._started or self._closed:
             raise BipformError("ZenohTransport.exchange: the transport is not started")
         if k != self._k:
@@ -1226,7 +1232,7 @@ class ZenohTransport:
                     f"got {'None' if mi is None else got}"
                 )
         try:
-            return self._exchange(k, r, meas)
+            return self._exchange(k, r, meas, meanwhile)
         except BaseException as exc:
             self._failed = self._failed or f"step {k}: {exc}"
             raise
@@ -1269,7 +1275,11 @@ class ZenohTransport:
         return buf
 
     def _exchange(
-        self, k: int, r: np.ndarray, meas: Sequence[np.ndarray | None]
+        self,
+        k: int,
+        r: np.ndarray,
+        meas: Sequence[np.ndarray | None],
+        meanwhile: Callable[[], None] | None,
     ) -> list[AgentReply]:
         assert self._enc_r is not None
         self._take_u(k)
@@ -1283,6 +1293,8 @@ class ZenohTransport:
                     if mi is None
                     else enc.encode(k, mi)
                 )
+            if meanwhile is not None:
+                meanwhile()
             replies: list[AgentReply | None] = [None] * len(self._configs)
             missing = len(replies)
             deadline = time.monotonic() + self.timeout

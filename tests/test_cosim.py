@@ -6,11 +6,12 @@ import bipform.orchestrator.master as master
 import numpy as np
 import pytest
 from bipform.agents.design import design
-from bipform.agents.errors import ParticipantError
+from bipform.agents.errors import BipformError, ParticipantError
 from bipform.agents.generate import generate_scenario
 from bipform.agents.refsim import simulate
 from bipform.orchestrator.master import CertificateError, build_plants, run
 from bipform.orchestrator.plants import FmuPlant, PlantBatch
+from bipform.orchestrator.transport import LocalTransport
 
 pytestmark = pytest.mark.fmu
 
@@ -417,3 +418,53 @@ def test_a_failing_plant_stops_the_batch_in_plant_order(paper, tmp_path):
     finally:
         for p in plants:
             p.terminate()
+
+
+class _FailingTransport(LocalTransport):
+    """LocalTransport whose exchange of step ``at`` raises after (or before) ``meanwhile``."""
+
+    def __init__(self, at, *, after_meanwhile):
+        super().__init__()
+        self.at, self.after = at, after_meanwhile
+
+    def exchange(self, k, r, meas, meanwhile=None):
+        if k == self.at:
+            if self.after and meanwhile is not None:
+                meanwhile()
+            raise BipformError(f"controllers lost at step {k}")
+        return super().exchange(k, r, meas, meanwhile)
+
+
+@pytest.mark.parametrize("after_meanwhile", [True, False])
+def test_observers_get_every_complete_step_when_the_exchange_fails(
+    paper, tmp_path, after_meanwhile
+):
+    """Step k-1 reaches the observers while step k is exchanged (master docstring): a failing
+    exchange of step k, before or after that hand-over, still leaves steps 0..k-1, in order."""
+    rec = Recorder()
+    tr = _FailingTransport(25, after_meanwhile=after_meanwhile)
+    res = run(paper, steps=60, observers=[rec], transport=tr, fmu_dir=tmp_path)
+    assert res.status == "error" and res.error == "controllers lost at step 25"
+    assert res.completed == 25
+    assert [r.k for r in rec.records] == list(range(25))
+    assert rec.result is res
+
+
+def test_an_observer_failing_inside_the_exchange_ends_the_run_with_its_error(paper, tmp_path):
+    rec = Recorder()
+
+    class Broken:
+        def start(self, info):
+            pass
+
+        def step_complete(self, k, r):
+            if k == 7:
+                raise BipformError(f"disk full at step {k}")
+
+        def finish(self, result):
+            pass
+
+    res = run(paper, steps=30, observers=[rec, Broken()], fmu_dir=tmp_path)
+    assert res.status == "error" and "disk full at step 7" in res.error
+    assert [r.k for r in rec.records] == list(range(8))  # the recorder came first
+    assert rec.result is res

@@ -76,7 +76,12 @@ class Status:
 
 
 class TimedTransport:
-    """Delegates to a ZenohTransport and notes when (and how) an exchange failed."""
+    """Delegates to a ZenohTransport and notes when (and how) an exchange failed.
+
+    The master's ``meanwhile`` (step k-1 to the observers, where the Injector strikes) runs
+    before step k's messages go out, not while the agents work on step k: a fault "at step
+    k" then happens between steps k and k+1, which the tests' step numbers count on.
+    """
 
     def __init__(self, inner: Any) -> None:
         self.inner = inner
@@ -87,8 +92,10 @@ class TimedTransport:
     def start(self, setup: Any) -> None:
         self.inner.start(setup)
 
-    def exchange(self, k: int, r: Any, meas: Any) -> Any:
+    def exchange(self, k: int, r: Any, meas: Any, meanwhile: Any = None) -> Any:
         try:
+            if meanwhile is not None:
+                meanwhile()
             return self.inner.exchange(k, r, meas)
         except BaseException as exc:
             self.t_error = time.monotonic()
