@@ -10,8 +10,9 @@ Rows (same scenarios, same steps):
                 no log, no MAC): the transport floor;
 5. ``full``     ``bipform run`` over Zenoh with FMUs and MCAP logging.
 
-Each (row, scenario) runs in a fresh subprocess (so peak RSS is its own), ``--repeat`` times;
-the table gives medians. Usage: ``python bench/run.py [--quick] [--json out.json]``.
+Each (row, scenario) runs in a fresh subprocess (so peak RSS is its own), ``--repeat`` times,
+the repetitions interleaved across the rows; the table gives medians.
+Usage: ``python bench/run.py [--quick] [--repeat N] [--rows ...] [--scenarios ...] [--json out.json]``.
 """
 
 from __future__ import annotations
@@ -173,8 +174,14 @@ def main(argv: list[str] | None = None) -> int:
         steps_for = {k: max(100, v // 4) for k, v in steps_for.items()}
     table = []
     for scen in scens:
+        # repetitions interleaved across the rows, so that a change of the machine's load
+        # hits every row of the scenario alike
+        by_row: dict[str, list[dict]] = {row: [] for row in rows}
+        for _ in range(args.repeat):
+            for row in rows:
+                by_row[row].append(_child(row, scen, steps_for.get(scen, 200)))
         for row in rows:
-            runs = [_child(row, scen, steps_for.get(scen, 200)) for _ in range(args.repeat)]
+            runs = by_row[row]
             ok = [r for r in runs if "error" not in r]
             if not ok:
                 table.append({"row": row, "scenario": scen, "error": runs[0]["error"]})
