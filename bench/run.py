@@ -12,7 +12,7 @@ Rows (same scenarios, same steps):
 
 Each (row, scenario) runs in a fresh subprocess (so peak RSS is its own), ``--repeat`` times,
 the repetitions interleaved across the rows; the table gives medians.
-Usage: ``python bench/run.py [--quick] [--repeat N] [--rows ...] [--scenarios ...] [--json out.json]``.
+Usage: ``python bench/run.py [--quick] [--repeat N] [--rows R,..] [--scenarios S,..] [--json F]``.
 """
 
 from __future__ import annotations
