@@ -354,6 +354,13 @@ class Signer:
         return FloatEncoder(self, kind, sender, subject, n)
 
 
+def _stream_head(kind: Kind, sender: int, subject: int, tag: bytes, n: int) -> tuple[bytes, bytes]:
+    """The fixed header bytes of a float stream with flags 0 and ``n`` values: bytes 0-15
+    (magic to subject) and 24-35 (run tag, length); bytes 16-23 are k."""
+    head = _HEADER.pack(MAGIC, VERSION, int(kind), 0, sender, subject, 0, tag, 8 * n)
+    return head[:16], head[24:]
+
+
 class FloatEncoder:
     """Builds the float messages of one stream ``(kind, sender, subject)`` with ``n`` values,
     flags 0: the same bytes as :meth:`Signer.floats`, with the fixed header fields packed once
@@ -364,9 +371,7 @@ class FloatEncoder:
     def __init__(self, signer: Signer, kind: Kind, sender: int, subject: int, n: int) -> None:
         self._signer = signer
         self._kind, self._sender, self._subject, self._n = kind, sender, subject, n
-        head = _HEADER.pack(MAGIC, VERSION, int(kind), 0, sender, subject, 0, signer._tag, 8 * n)
-        self._prefix = head[:16]
-        self._suffix = head[24:]
+        self._prefix, self._suffix = _stream_head(kind, sender, subject, signer._tag, n)
         self._key = signer._key
 
     def encode(self, k: int, *arrays: np.ndarray | None) -> bytes:
@@ -547,9 +552,7 @@ class FloatStream:
         self._v = verifier
         self._kind, self._sender, self._subject, self._nf = kind, sender, subject, n_floats
         self._stream = (int(kind), sender, subject)
-        head = _HEADER.pack(MAGIC, VERSION, int(kind), 0, sender, subject, 0, verifier._tag, 8 * n)
-        self._prefix = head[:16]
-        self._suffix = head[24:]
+        self._prefix, self._suffix = _stream_head(kind, sender, subject, verifier._tag, n)
         self._n = n
         self._end = HEADER_SIZE + 8 * n
         self._size = self._end + TAG_SIZE

@@ -128,6 +128,7 @@ _PROBE_PERIOD = 0.05
 _POLL_PERIOD = 0.25
 _EV_UWAKE = 7  # every agent's U of the step being collected has (probably) arrived
 _K_PACK = struct.Struct("<Q").pack
+_U_KIND = bytes([Kind.U])  # the kind byte of a U message
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -535,15 +536,9 @@ class ZenohTransport:
         q = self._q
         for slot, cfg in enumerate(self._configs):
             self._keep.append(s.declare_subscriber(keys.u(cfg.i), self._u_callback(slot)))
-
-        def on_token(sample: zenoh.Sample, put=q.put, PUT=zenoh.SampleKind.PUT) -> None:
-            put((_EV_ALIVE, 1 if sample.kind == PUT else 0, str(sample.key_expr)))
-
         self._keep.append(
             s.liveliness().declare_subscriber(
-                keys.all_alive_agents,
-                zenoh.handlers.Callback(on_token, indirect=False),
-                history=True,
+                keys.all_alive_agents, _token_cb(q, _EV_ALIVE), history=True
             )
         )
         self._pub_r = s.declare_publisher(keys.eta(0), congestion_control=block)
@@ -578,15 +573,9 @@ class ZenohTransport:
             self._keep.append(s.declare_subscriber(keys.fmu_reply(p), _sample_cb(q, _EV_PLANT, p)))
             rp.pub = s.declare_publisher(keys.fmu_call(p), congestion_control=block)
             self._keep.append(rp.pub)
-
-        def on_token(sample: zenoh.Sample, put=q.put, PUT=zenoh.SampleKind.PUT) -> None:
-            put((_EV_PALIVE, 1 if sample.kind == PUT else 0, str(sample.key_expr)))
-
         self._keep.append(
             s.liveliness().declare_subscriber(
-                keys.all_alive_fmus,
-                zenoh.handlers.Callback(on_token, indirect=False),
-                history=True,
+                keys.all_alive_fmus, _token_cb(q, _EV_PALIVE), history=True
             )
         )
 
@@ -798,7 +787,7 @@ class ZenohTransport:
         elif tag == _EV_ALIVE:
             self._on_alive(val, data, step)
         elif tag == _EV_U:
-            self._on_u(val, data, step, None)
+            self._on_u(val, data, step)
         elif tag == _EV_PQUERY:
             self._answer_plants(data)
         elif tag == _EV_PALIVE:
@@ -836,7 +825,7 @@ class ZenohTransport:
             except queue.Empty:
                 return
             if tag == _EV_U and len(data) > 6 and data[5] == Kind.ERROR:
-                self._on_u(val, data, None, None)
+                self._on_u(val, data, None)
             elif tag in _QUERIES:
                 data.drop()
 
@@ -892,35 +881,27 @@ class ZenohTransport:
         finally:
             query.drop()
 
-    def _on_u(
-        self, slot: int, data: bytes, step: int | None, replies: list[AgentReply | None] | None
-    ) -> bool:
-        """Verify one message on agent ``slot``'s u key; True when it is U(step)."""
+    def _on_u(self, slot: int, data: bytes, step: int | None) -> None:
+        """Verify one message on agent ``slot``'s u key that is not an awaited U (see
+        :meth:`_on_step_u`): READY, STATS, ERROR are acted on, a late or repeated U counted."""
         cfg = self._configs[slot]
         i = cfg.i
         kind = data[5] if len(data) > 6 else 0
         v = self.verifier
         if kind == Kind.U:
-            if step is None or replies is None:
+            if step is None:
                 v.verify(data, kinds=Kind.U, sender=i, subject=i, min_k=self._k, max_k=self._k - 1)
-                return False
-            m, h, n = self._sizes[slot]
-            msg = v.verify(
-                data, kinds=Kind.U, sender=i, subject=i, min_k=step, max_k=step, n_floats=m + h + n
-            )
-            if msg is None:
-                return False
-            vals = msg.values
-            assert vals is not None
-            replies[slot] = AgentReply(
-                vals[:m].copy(), vals[m : m + h].copy(), vals[m + h :].copy() if n else None
-            )
-            return True
+            else:
+                n = sum(self._sizes[slot])
+                v.verify(
+                    data, kinds=Kind.U, sender=i, subject=i, min_k=step, max_k=step, n_floats=n
+                )
+            return
         if kind == Kind.READY:
             msg = v.verify(data, kinds=Kind.READY, sender=i, subject=i)
             if msg is not None:
                 self._ready.add(i)
-            return False
+            return
         if kind == Kind.STATS:
             msg = v.verify(data, kinds=Kind.STATS, sender=i, subject=i)
             if msg is not None and msg.obj is not None:
@@ -937,7 +918,7 @@ class ZenohTransport:
                     self._inject_reports[str(i)] = msg.obj["inject"]
                 if isinstance(msg.obj.get("direct_from"), int):
                     self._direct_from[str(i)] = msg.obj["direct_from"]
-            return False
+            return
         if kind == Kind.ERROR:
             msg = v.verify(data, kinds=Kind.ERROR, sender=i, subject=i)
             if msg is not None and msg.obj is not None:
@@ -945,10 +926,9 @@ class ZenohTransport:
                 raise PeerError(
                     f"agent {i} ({cfg.name}) failed at step {msg.k}: {msg.obj.get('error')}"
                 )
-            return False
+            return
         # anything else: let the verifier name the reason (wrong_kind, malformed, ...)
         v.verify(data, kinds=Kind.U, sender=i, subject=i)
-        return False
 
     def _check_children(self, step: int | None) -> None:
         for c in self._children:
@@ -1328,8 +1308,8 @@ class ZenohTransport:
 
     def _on_step_u(self, slot: int, data: bytes, k: int, replies: list[AgentReply | None]) -> int:
         """One message on agent ``slot``'s u key during step k; 1 when it is the awaited U(k)."""
-        if replies[slot] is not None or data[5:6] != b"\x02":
-            self._on_u(slot, data, k, replies)  # a duplicate is counted; READY, ERROR, ...
+        if replies[slot] is not None or data[5:6] != _U_KIND:
+            self._on_u(slot, data, k)  # a duplicate is counted; READY, ERROR, ...
             return 0
         got = self._u_in[slot].verify(data, k, k)
         if got is None:
@@ -1374,7 +1354,7 @@ class ZenohTransport:
                 continue
             tag, val, data = ev
             if tag == _EV_U:
-                self._on_u(val, data, None, None)
+                self._on_u(val, data, None)
             elif tag == _EV_QUERY:
                 self._answer(data)
             elif tag == _EV_PQUERY:
@@ -1546,6 +1526,16 @@ class ZenohTransport:
 def _is_loopback(endpoint: str) -> bool:
     host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0]
     return host in ("127.0.0.1", "localhost", "[::1]") or host.startswith("127.")
+
+
+def _token_cb(q: queue.SimpleQueue, tag: int) -> zenoh.handlers.Callback:
+    """Liveliness: ``(tag, 1 | 0, key)`` onto the queue as a token appears | goes."""
+    put, PUT = q.put, zenoh.SampleKind.PUT
+
+    def on_token(sample: zenoh.Sample) -> None:
+        put((tag, 1 if sample.kind == PUT else 0, str(sample.key_expr)))
+
+    return zenoh.handlers.Callback(on_token, indirect=False)
 
 
 def _sample_cb(q: queue.SimpleQueue, tag: int, slot: int) -> zenoh.handlers.Callback:
