@@ -26,7 +26,7 @@ Join (per process)
        CONTROL probe (so orchestrator -> agent works); it answers every probe with READY.
     5. CONTROL start (or the first MEAS) ends the join.
 
-Step k (per hosted agent, a state machine fed by the queue)
+Step k (per hosted agent, a state machine fed by the queue or, in direct mode, the callbacks)
     MEAS(k) -> ``u = ctl.control(k, meas)`` -> put U(k) = u | eta_i(k) | xhat_i(k)
     -> once ETA(k) of every in-neighbour is in -> ``ctl.observe(k, states)`` -> put ETA(k+1).
     Early messages are buffered: MEAS up to k+1, ETA up to k+2 (the most a neighbour can be
