@@ -141,6 +141,7 @@ import hashlib
 import hmac
 import json
 import math
+import os
 import struct
 import sys
 from collections.abc import Callable
@@ -238,6 +239,24 @@ _K_PACK = struct.Struct("<Q").pack
 _K_UNPACK = struct.Struct("<Q").unpack_from
 _L_PACK = struct.Struct("<I").pack
 _LITTLE = sys.byteorder == "little"  # ndarray.tobytes() is then already "<f8"
+
+
+def _native_wire() -> Any:
+    """The compiled step path (agents/_wirefast.c), or None: not built, turned off with
+    ``BIPFORM_NATIVE_WIRE=0``, or a big-endian host. It gives the same bytes and verdicts as
+    the Python path of FloatEncoder / FloatStream, which it hands every unusual case."""
+    if os.environ.get("BIPFORM_NATIVE_WIRE", "1") == "0" or not _LITTLE:
+        return None
+    try:
+        from . import _wirefast  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    return _wirefast
+
+
+_NATIVE = _native_wire()
+#: whether float streams built now sign and check in C (see _native_wire)
+NATIVE = _NATIVE is not None
 
 
 def run_key(secret: bytes, run_id: str) -> bytes:
@@ -364,18 +383,39 @@ def _stream_head(kind: Kind, sender: int, subject: int, tag: bytes, n: int) -> t
 class FloatEncoder:
     """Builds the float messages of one stream ``(kind, sender, subject)`` with ``n`` values,
     flags 0: the same bytes as :meth:`Signer.floats`, with the fixed header fields packed once
-    (the per-step cost on the lock-step path is one join and one HMAC)."""
+    (the per-step cost on the lock-step path is one join and one HMAC), or, with the compiled
+    step path, one C call."""
 
-    __slots__ = ("_signer", "_kind", "_sender", "_subject", "_n", "_prefix", "_suffix", "_key")
+    __slots__ = (
+        "_signer",
+        "_kind",
+        "_sender",
+        "_subject",
+        "_n",
+        "_prefix",
+        "_suffix",
+        "_key",
+        "_seal",
+    )
 
     def __init__(self, signer: Signer, kind: Kind, sender: int, subject: int, n: int) -> None:
         self._signer = signer
         self._kind, self._sender, self._subject, self._n = kind, sender, subject, n
         self._prefix, self._suffix = _stream_head(kind, sender, subject, signer._tag, n)
         self._key = signer._key
+        self._seal = (
+            None
+            if _NATIVE is None
+            else _NATIVE.Sealer(self._key, self._prefix, self._suffix, n).seal
+        )
 
     def encode(self, k: int, *arrays: np.ndarray | None) -> bytes:
         """The message of step ``k``; ``arrays`` (float64, None skipped) hold ``n`` values."""
+        seal = self._seal
+        if seal is not None:
+            out = seal(k, *arrays)
+            if out is not None:
+                return out  # type: ignore[no-any-return]
         if not _LITTLE:  # pragma: no cover - big-endian hosts take the general path
             return self._signer.floats(self._kind, self._sender, self._subject, k, *arrays)
         parts = [self._prefix, _K_PACK(k), self._suffix]
@@ -520,7 +560,8 @@ class FloatStream:
     """:meth:`Verifier.verify` for one float stream ``(kind, sender, subject)``, fast when
     the message is the usual one (flags 0, ``n`` values): then one slice comparison stands
     for the magic, version, kind, flags, sender and subject checks and one for the run tag
-    and the length. Any other message takes :meth:`Verifier.verify` itself, so verdicts,
+    and the length (with the compiled step path: one C call for those, the MAC and the
+    finite values). Any other message takes :meth:`Verifier.verify` itself, so verdicts,
     reasons and counts are exactly the same."""
 
     __slots__ = (
@@ -538,6 +579,7 @@ class FloatStream:
         "_zero",
         "_key",
         "_last",
+        "_check",
     )
 
     def __init__(
@@ -559,12 +601,25 @@ class FloatStream:
         self._zero = np.zeros(n)
         self._key = verifier._key
         self._last = verifier._last
+        self._check = (
+            None
+            if _NATIVE is None
+            else _NATIVE.Checker(self._key, self._prefix, self._suffix, n).check
+        )
 
     def verify(
         self, data: bytes, min_k: int | None = None, max_k: int | None = None
     ) -> tuple[int, np.ndarray] | None:
         """``(k, values)`` of the verified message, or None (dropped and counted)."""
         v = self._v
+        check = self._check
+        if check is not None:
+            k = check(data)  # a usual, authentic message with finite values, or None
+            if k is not None:
+                v.last_reason = None
+                n = self._n
+                values = np.frombuffer(data, "<f8", n, HEADER_SIZE) if n else self._zero
+                return self._window(k, values, min_k, max_k)
         if (
             len(data) != self._size
             or data[:16] != self._prefix
@@ -593,7 +648,13 @@ class FloatStream:
                 return None
         else:
             values = self._zero
-        k = _K_UNPACK(data, 16)[0]
+        return self._window(_K_UNPACK(data, 16)[0], values, min_k, max_k)
+
+    def _window(
+        self, k: int, values: np.ndarray, min_k: int | None, max_k: int | None
+    ) -> tuple[int, np.ndarray] | None:
+        """The step checks of an authentic message (as :meth:`Verifier.verify` makes them)."""
+        v = self._v
         if max_k is not None and k > max_k:
             v._reject("future")
             return None

@@ -1,8 +1,9 @@
-"""Lock-step throughput: a bare Zenoh loop vs the ZenohTransport exchange loop.
+"""Lock-step throughput: a bare Zenoh loop, the same loop signed, and the ZenohTransport
+exchange loop.
 
     python bench/zenoh_bench.py [--steps 500] [--repeat 3] [--agents-per-process 1] [--json]
 
-Both rows use the paper example's graph (6 agents, law 16) with one process per agent (or
+All rows use the paper example's graph (6 agents, law 16) with one process per agent (or
 ``--agents-per-process K``), peer mode on 127.0.0.1, multicast scouting off, congestion
 control BLOCK, and the same message pattern and sizes per step k:
 
@@ -14,7 +15,10 @@ control BLOCK, and the same message pattern and sizes per step k:
 message (header and MAC), no MAC computed or checked, no control law (agents echo fixed
 arrays), no plant, no log; the same threading as the real rows (agents handle MEAS / ETA in
 the Zenoh callback once the run started; the orchestrator is woken once per step, when every
-U is in). ``transport``: ``ZenohTransport.exchange`` with the
+U is in). ``bare signed``: the same loop, every step message built by the runtime's
+``FloatEncoder`` and checked by its ``FloatStream`` (HMAC-SHA256, run tag, step window)
+on every receiver, the orchestrator included; still no law, plant or log: the floor of a
+signed lock-step. ``transport``: ``ZenohTransport.exchange`` with the
 real agent runtime (signed, verified messages, the control law), fed fixed r and x (no
 plant, no log). Each repetition starts fresh processes, runs ``--warmup`` steps, then
 times ``--steps`` steps; the rows' repetitions are interleaved and each row reports its median
@@ -42,6 +46,7 @@ _K = struct.Struct("<Q")
 #: what a signed message has beyond the step number and the floats (36 B header - 8 + 32 B
 #: MAC): the bare messages carry it as zeros, so both rows move the same bytes
 _PAD = bytes(36 - 8 + 32)
+_SECRET = bytes(range(32))
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = ROOT / "specs" / "paper_example.toml"
 
@@ -54,13 +59,20 @@ def _zenoh_config(listen, connect):
 
 # -- the bare agent process -------------------------------------------------------------------
 def bare_agent(
-    run: str, ids: list[int], links: dict[int, list[int]], connect: str, sizes: tuple[int, int, int]
+    run: str,
+    ids: list[int],
+    links: dict[int, list[int]],
+    connect: str,
+    sizes: tuple[int, int, int],
+    signed: bool = False,
 ) -> int:
     """Bare agents: same keys, message pattern and message sizes as the runtime, the same
     threading (a worker thread for the join, then MEAS / ETA handled in the Zenoh callback,
-    one lock), no MAC, no arithmetic."""
+    one lock), no arithmetic; no MAC, or (``signed``) the runtime's signing and checking of
+    every step message and nothing else."""
     import zenoh
     from bipform.agents.keys import RunKeys
+    from bipform.agents.wire import Kind, Signer, Verifier
 
     n_meas, n_u, h = sizes
     keys = RunKeys(run)
@@ -79,6 +91,13 @@ def bare_agent(
             subs_of.setdefault(j, []).append(i)
     eta_pad = np.arange(h, dtype="<f8").tobytes() + _PAD
     u_pad = np.arange(n_u + h, dtype="<f8").tobytes() + _PAD
+    # signed: the runtime's step-path encoders and checkers (specs/protocol.md section 5)
+    signer, verifier = Signer(_SECRET, run), Verifier(_SECRET, run)
+    eta_vals, u_vals = np.arange(h, dtype=float), np.arange(n_u + h, dtype=float)
+    eta_enc = {i: signer.float_stream(Kind.ETA, i, i, h) for i in ids}
+    u_enc = {i: signer.float_stream(Kind.U, i, i, n_u + h) for i in ids}
+    meas_chk = {i: verifier.float_stream(Kind.MEAS, 0, i, n_meas) for i in ids}
+    eta_chk = {j: verifier.float_stream(Kind.ETA, j, j, h) for i in ids for j in links[i]}
     step = dict.fromkeys(ids, 0)
     u_sent = dict.fromkeys(ids, False)
     meas: dict[int, set[int]] = {i: set() for i in ids}
@@ -86,7 +105,7 @@ def bare_agent(
     pending: list[tuple[str, int, bytes]] = []
 
     def publish_eta(i: int, k: int) -> None:
-        data = _K.pack(k) + eta_pad
+        data = eta_enc[i].encode(k, eta_vals) if signed else _K.pack(k) + eta_pad
         pub_eta[i].put(data)
         if i in subs_of:
             pending.append(("eta", i, data))
@@ -98,7 +117,7 @@ def bare_agent(
                 if k not in meas[i]:
                     return
                 meas[i].discard(k)
-                pub_u[i].put(_K.pack(k) + u_pad)
+                pub_u[i].put(u_enc[i].encode(k, u_vals) if signed else _K.pack(k) + u_pad)
                 u_sent[i] = True
             have = etas.get((i, k), set())
             if not need[i] <= have:
@@ -108,12 +127,23 @@ def bare_agent(
             step[i] = k + 1
             publish_eta(i, k + 1)
 
+    def step_of(chk: Any, data: bytes) -> int | None:
+        if not signed:
+            return _K.unpack_from(data)[0]
+        got = chk.verify(data)
+        return None if got is None else got[0]
+
     def handle(tag: str, val: int, data: bytes) -> None:
         if tag == "meas":
-            meas[val].add(_K.unpack_from(data)[0])
+            k = step_of(meas_chk[val], data)
+            if k is None:
+                return
+            meas[val].add(k)
             advance(val)
         else:
-            k = _K.unpack_from(data)[0]
+            k = step_of(eta_chk.get(val), data)
+            if k is None:
+                return
             for i in subs_of.get(val, ()):
                 if k >= step[i]:
                     etas.setdefault((i, k), set()).add(val)
@@ -208,10 +238,12 @@ def _paper():
     return sc, agent_configs(sc, design(sc))
 
 
-def bare_row(steps: int, warmup: int, per_process: int) -> float:
-    """One repetition of the bare loop; returns steps/s."""
+def bare_row(steps: int, warmup: int, per_process: int, signed: bool = False) -> float:
+    """One repetition of the bare loop (``signed``: every step message signed and checked as
+    the runtime does it); returns steps/s."""
     import zenoh
     from bipform.agents.keys import RunKeys
+    from bipform.agents.wire import Kind, Signer, Verifier
     from bipform.orchestrator.zenoh_transport import free_port
 
     sc, configs = _paper()
@@ -229,12 +261,27 @@ def bare_row(steps: int, warmup: int, per_process: int) -> float:
     lock = threading.Lock()
     collect: list[bytes | None] = [None]
     seen: set[int] = set()
+    c0 = configs[0]
+    sizes = (int(c0.K1.shape[1]), c0.m, int(c0.eta0.shape[0]))
+    signer, verifier = Signer(_SECRET, run), Verifier(_SECRET, run)
+    u_chk = {i: verifier.float_stream(Kind.U, i, i, sizes[1] + sizes[2]) for i in ids}
+    r_enc = signer.float_stream(Kind.ETA, 0, 0, sizes[2])
+    meas_enc = [signer.float_stream(Kind.MEAS, 0, i, sizes[0]) for i in ids]
+
+    def is_u_of_step(i: int, data: bytes) -> bool:
+        if collect[0] is None:
+            return False
+        if not signed:
+            return data[:8] == collect[0]
+        got = u_chk[i].verify(data)
+        return got is not None and _K.pack(got[0]) == collect[0]
+
     for i in ids:
 
         def on(sample, put=q.put, i=i):
             data = sample.payload.to_bytes()
             with lock:
-                if collect[0] is not None and data[:8] == collect[0]:
+                if is_u_of_step(i, data):
                     seen.add(i)
                     if len(seen) == len(ids):
                         put((0, b"all"))
@@ -247,8 +294,6 @@ def bare_row(steps: int, warmup: int, per_process: int) -> float:
     pub_ctl = s.declare_publisher(keys.control, congestion_control=block)
     keep += [pub_r, *pub_meas, pub_ctl]
     procs = []
-    c0 = configs[0]
-    sizes = (int(c0.K1.shape[1]), c0.m, int(c0.eta0.shape[0]))
     for n in range(0, len(ids), per_process):
         group = ids[n : n + per_process]
         links = {i: list(configs[slot[i]].neighbours) for i in group}
@@ -265,6 +310,7 @@ def bare_row(steps: int, warmup: int, per_process: int) -> float:
                             "links": {str(i): v for i, v in links.items()},
                             "connect": ep,
                             "sizes": sizes,
+                            "signed": signed,
                         }
                     ),
                 ]
@@ -287,15 +333,21 @@ def bare_row(steps: int, warmup: int, per_process: int) -> float:
                     ready.add(i)
         r = np.zeros(sizes[2]).tobytes() + _PAD
         x = np.zeros(sizes[0]).tobytes() + _PAD
+        r_vals, x_vals = np.zeros(sizes[2]), np.zeros(sizes[0])
 
         def step(k: int) -> None:
             kb = _K.pack(k)
             with lock:
                 collect[0] = kb
                 seen.clear()
-            pub_r.put(kb + r)
-            for p in pub_meas:
-                p.put(kb + x)
+            if signed:
+                pub_r.put(r_enc.encode(k, r_vals))
+                for p, enc in zip(pub_meas, meas_enc):
+                    p.put(enc.encode(k, x_vals))
+            else:
+                pub_r.put(kb + r)
+                for p in pub_meas:
+                    p.put(kb + x)
             while q.get(timeout=10)[1] != b"all":
                 pass
 
@@ -341,8 +393,14 @@ def transport_row(steps: int, warmup: int, per_process: int) -> float:
         tr.close()
 
 
+def bare_signed_row(steps: int, warmup: int, per_process: int) -> float:
+    """One repetition of the bare loop with signed, checked messages; returns steps/s."""
+    return bare_row(steps, warmup, per_process, signed=True)
+
+
 ROWS = {
     "bare zenoh lock-step (no MAC, no law)": bare_row,
+    "bare, signed and checked (no law)": bare_signed_row,
     "ZenohTransport.exchange": transport_row,
 }
 
@@ -370,6 +428,7 @@ def main(argv: list[str] | None = None) -> int:
             {int(i): v for i, v in spec["links"].items()},
             spec["connect"],
             tuple(spec["sizes"]),
+            bool(spec.get("signed", False)),
         )
     _SCENARIO["agents"] = args.agents
     results: dict[str, dict] = {}
@@ -386,7 +445,12 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
     names = list(ROWS)
-    ratio = results[names[1]]["median"] / results[names[0]]["median"]
+    bare, signed, transport = (results[n]["median"] for n in names)
+    ratios = {
+        "transport / bare": transport / bare,
+        "transport / bare signed": transport / signed,
+        "bare signed / bare": signed / bare,
+    }
     graph = f"generated, {args.agents} agents" if args.agents else "paper example, 6 agents"
     layout = f"{graph}, {args.agents_per_process} per process"
     if args.json:
@@ -396,15 +460,14 @@ def main(argv: list[str] | None = None) -> int:
                     "layout": layout,
                     "steps": args.steps,
                     "rows": results,
-                    "ratio_transport_over_bare": ratio,
+                    "ratios": ratios,
                 }
             )
         )
     else:
-        print(
-            f"{'ratio transport / bare':<40} {ratio:8.2f}   ({layout}, {args.steps} steps, "
-            f"median of {args.repeat})"
-        )
+        for name, ratio in ratios.items():
+            print(f"{'ratio ' + name:<40} {ratio:8.2f}")
+        print(f"({layout}, {args.steps} steps, median of {args.repeat})")
     return 0
 
 

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
+import hmac
+import os
 import struct
 
 import numpy as np
 import pytest
+from bipform.agents import wire
 from bipform.agents.errors import ProtocolError
 from bipform.agents.keys import RunKeys, validate_run_id
 from bipform.agents.wire import (
@@ -235,7 +239,61 @@ def test_forget_resets_a_stream(pair) -> None:
 
 # -- secrets and keys -------------------------------------------------------------------------
 # -- the step path: FloatEncoder / FloatStream ------------------------------------------------
-def test_float_encoder_bytes_equal_signer_floats() -> None:
+@pytest.fixture(params=["native", "python"])
+def step_path(request, monkeypatch) -> str:
+    """FloatEncoder / FloatStream built with the compiled step path, and without it."""
+    if request.param == "python":
+        monkeypatch.setattr(wire, "_NATIVE", None)
+    elif wire._NATIVE is None:
+        pytest.skip("agents/_wirefast.c is not built here (or BIPFORM_NATIVE_WIRE=0)")
+    return request.param
+
+
+@pytest.mark.skipif(
+    os.environ.get("BIPFORM_NATIVE_WIRE") == "0", reason="compiled step path turned off"
+)
+def test_native_step_path_is_built() -> None:
+    """The install builds agents/_wirefast.c (setup.py): the runs and the tests use it."""
+    assert wire.NATIVE and wire._NATIVE is not None
+    assert Signer(SECRET, RUN).float_stream(Kind.ETA, 1, 1, 4)._seal is not None
+
+
+@pytest.mark.skipif(wire._NATIVE is None, reason="agents/_wirefast.c is not built here")
+def test_native_hmac_equals_hmac_sha256() -> None:
+    """The C HMAC (key states computed once) is RFC 2104 HMAC-SHA256, keys longer than a
+    block included."""
+    rng = np.random.default_rng(5)
+    for key_len in (0, 1, 16, 32, 63, 64, 65, 200):
+        key = rng.bytes(key_len)
+        for msg_len in (0, 1, 55, 56, 63, 64, 65, 68, 100, 119, 120, 1000):
+            msg = rng.bytes(msg_len)
+            want = hmac.new(key, msg, hashlib.sha256).digest()
+            assert wire._NATIVE.hmac_sha256(key, msg) == want, (key_len, msg_len)
+
+
+@pytest.mark.skipif(wire._NATIVE is None, reason="agents/_wirefast.c is not built here")
+def test_native_sealer_hands_unusual_input_to_python() -> None:
+    """Sealer.seal answers None (the Python path builds the message or raises) for what it
+    does not take: other dtypes, strided arrays, the wrong count, k outside u64."""
+    s = Signer(SECRET, RUN)
+    enc = s.float_stream(Kind.ETA, 1, 1, 4)
+    seal = enc._seal
+    x = np.array([1.0, -0.0, 2.5, 1e-310])
+    assert seal(3, x) == s.floats(Kind.ETA, 1, 1, 3, x)
+    assert seal(3, x[:2], None, x[2:]) == s.floats(Kind.ETA, 1, 1, 3, x)
+    assert seal(3, np.arange(4)) is None  # int64
+    assert seal(3, x.astype(np.float32)) is None
+    assert seal(3, np.arange(8.0)[::2]) is None  # not contiguous
+    assert seal(3, x[:3]) is None and seal(3, x, x[:1]) is None and seal(3) is None
+    assert seal(-1, x) is None and seal(2**64, x) is None
+    assert seal(2**64 - 1, x) == s.floats(Kind.ETA, 1, 1, 2**64 - 1, x)
+    with pytest.raises(ValueError, match="ETA message of 1: expected 4 values, got 3"):
+        enc.encode(1, x[:3])
+    with pytest.raises(struct.error):
+        enc.encode(-1, x)
+
+
+def test_float_encoder_bytes_equal_signer_floats(step_path) -> None:
     s = Signer(SECRET, RUN)
     rng = np.random.default_rng(3)
     enc = s.float_stream(Kind.U, 4, 4, 2 + 4 + 3)
@@ -272,11 +330,12 @@ def _mutations(signer: Signer) -> list[bytes]:
 
 
 @pytest.mark.parametrize("window", [(None, None), (5, 7), (6, 6), (0, 100)])
-def test_float_stream_verdicts_equal_verifier(window) -> None:
+def test_float_stream_verdicts_equal_verifier(window, step_path) -> None:
     """FloatStream takes shortcuts; its verdicts, values and counts must be verify()'s."""
     signer = Signer(SECRET, RUN)
     slow, fast = Verifier(SECRET, RUN), Verifier(SECRET, RUN)
     stream = fast.float_stream(Kind.ETA, 1, 1, 4)
+    assert (stream._check is not None) == (step_path == "native")
     lo, hi = window
     for n, data in enumerate(_mutations(signer)):
         msg = slow.verify(data, kinds=Kind.ETA, sender=1, subject=1, min_k=lo, max_k=hi, n_floats=4)
@@ -295,7 +354,7 @@ def test_float_stream_verdicts_equal_verifier(window) -> None:
         assert {"future", "stale", "duplicate"} <= reasons
 
 
-def test_float_stream_other_sizes_take_verify() -> None:
+def test_float_stream_other_sizes_take_verify(step_path) -> None:
     """A stream whose size depends on k (law 50's MEAS: empty at k = 0) defers to verify."""
     s, v = Signer(SECRET, RUN), Verifier(SECRET, RUN)
     stream = v.float_stream(Kind.MEAS, 0, 3, 2, n_floats=lambda k: 0 if k == 0 else 2)
