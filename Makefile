@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 
 .PHONY: demo test lint bench clean venv
 
-$(VENV)/.stamp-base: pyproject.toml setup.py agents/_wirefast.c
+$(VENV)/.stamp-base: pyproject.toml setup.py agents/_wirefast.c orchestrator/_logfast.c
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -e .
 	touch $@
@@ -36,4 +36,4 @@ bench: $(VENV)/.stamp-test
 	$(PY) bench/run.py
 
 clean:
-	rm -rf $(VENV) runs build .pytest_cache agents/_wirefast*.so
+	rm -rf $(VENV) runs build .pytest_cache agents/_wirefast*.so orchestrator/_logfast*.so

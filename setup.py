@@ -1,7 +1,9 @@
-"""The one compiled part of the package: the step path of the wire protocol
-(agents/_wirefast.c, on OpenSSL's SHA-256). It is optional: without a C compiler, the Python
-headers or OpenSSL's headers the install goes on and agents/wire.py uses its Python path,
-which gives the same bytes and verdicts. Everything else is declared in pyproject.toml."""
+"""The compiled parts of the package: the step path of the wire protocol
+(agents/_wirefast.c, on OpenSSL's SHA-256) and the MCAP logger's step payloads
+(orchestrator/_logfast.c). Both are optional: without a C compiler, the Python headers or
+OpenSSL's headers the install goes on, and agents/wire.py and orchestrator/mcaplog.py use
+their Python paths, which give the same bytes and verdicts. Everything else is declared in
+pyproject.toml."""
 
 from setuptools import Extension, setup
 
@@ -13,6 +15,12 @@ setup(
             libraries=["crypto"],
             extra_compile_args=["-O2", "-Wall", "-Wextra"],
             optional=True,
-        )
+        ),
+        Extension(
+            "bipform.orchestrator._logfast",
+            ["orchestrator/_logfast.c"],
+            extra_compile_args=["-O2", "-Wall", "-Wextra"],
+            optional=True,
+        ),
     ]
 )

@@ -8,6 +8,9 @@ Rows (same scenarios, same steps):
                 fixed step, no controllers: compare its per-FMU-step cost with row 2's FMU part;
 4. ``bare``     a bare Zenoh lock-step loop with the same graph and message sizes (no FMUs,
                 no log, no MAC): the transport floor;
+   ``bare_signed`` the same loop with every step message signed and checked by the runtime's
+                encoders and checkers (still no law, FMUs or log): the floor of an
+                authenticated lock-step;
 5. ``full``     ``bipform run`` over Zenoh with FMUs and MCAP logging.
 
 Each (row, scenario) runs in a fresh subprocess (so peak RSS is its own), ``--repeat`` times,
@@ -29,7 +32,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ROWS = ("refsim", "local", "libcosim", "bare", "full", "full_nolog")
+ROWS = ("refsim", "local", "libcosim", "bare", "bare_signed", "full", "full_nolog")
 
 
 def _scenario(name: str):
@@ -40,6 +43,13 @@ def _scenario(name: str):
         return load_scenario(ROOT / "specs" / "paper_example.toml")
     N = int(name.removeprefix("N"))
     return generate_scenario(N, seed=1)
+
+
+def _native_wire() -> bool:
+    """Whether the agents and the orchestrator sign and check in C (agents/_wirefast.c)."""
+    from bipform.agents import wire
+
+    return wire.NATIVE
 
 
 def _agents_per_process(N: int) -> int:
@@ -120,12 +130,14 @@ def measure(row: str, scen: str, steps: int) -> dict:
         ex.step(steps)
         dt = time.perf_counter() - t0
         out["fmu_step_us"] = dt / (steps * len(parts.fmus)) * 1e6
-    elif row == "bare":
+    elif row in ("bare", "bare_signed"):
         sys.path.insert(0, str(ROOT / "bench"))
         import zenoh_bench  # type: ignore[import-not-found]
 
         zenoh_bench._SCENARIO["agents"] = 0 if scen == "paper" else N
-        rate = zenoh_bench.bare_row(steps, 50, _agents_per_process(N))
+        rate = zenoh_bench.bare_row(
+            steps, 50, _agents_per_process(N), signed=row == "bare_signed"
+        )
         dt = steps / rate
     else:
         raise SystemExit(f"unknown row {row!r}")
@@ -202,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
             {
                 "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
                 "host_cpus": os.cpu_count(),
+                "native_wire": _native_wire(),
                 "rows": table,
             },
             indent=2,
@@ -230,6 +243,13 @@ def _print_table(table: list[dict]) -> None:
         full, bare = by.get((scen, "full")), by.get((scen, "bare"))
         if full and bare and "error" not in full and "error" not in bare:
             parts.append(f"full/bare (5/4) = {full['steps_per_s'] / bare['steps_per_s']:.2f}")
+        signed = by.get((scen, "bare_signed"))
+        if full and signed and "error" not in full and "error" not in signed:
+            parts.append(f"full/bare_signed = {full['steps_per_s'] / signed['steps_per_s']:.2f}")
+        if bare and signed and "error" not in bare and "error" not in signed:
+            parts.append(
+                f"bare_signed/bare = {signed['steps_per_s'] / bare['steps_per_s']:.2f}"
+            )
         loc, lc = by.get((scen, "local")), by.get((scen, "libcosim"))
         if loc and lc and "fmu_step_us" in loc and "fmu_step_us" in lc:
             parts.append(

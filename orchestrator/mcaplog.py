@@ -130,6 +130,21 @@ _dtype = attrgetter("dtype")
 _FLOAT64 = {np.dtype(np.float64)}
 
 
+def _native_fill() -> Any:
+    """The compiled step payloads (orchestrator/_logfast.c ``fill``), or None: not built, or
+    turned off with ``BIPFORM_NATIVE_LOG=0``. Same bytes as the Python template path."""
+    if os.environ.get("BIPFORM_NATIVE_LOG", "1") == "0":
+        return None
+    try:
+        from ._logfast import fill  # type: ignore[import-not-found]
+    except ImportError:
+        return None
+    return fill
+
+
+_FILL = _native_fill()
+
+
 class LogError(BipformError, ValueError):
     """A log cannot be written or read (names the file and what is wrong)."""
 
@@ -369,6 +384,10 @@ class McapLogger:
         self._errors_at: list[int] = []  # which vectors are e_1..e_N
         self._template = ""
         self._slots: list[int] = []
+        # the same template for the compiled path: cut at its %s, slots and sizes as int32
+        self._pieces: tuple[bytes, ...] = ()
+        self._slots_i32 = np.zeros(0, dtype=np.int32)
+        self._sizes_i32 = np.zeros(0, dtype=np.int32)
         self._reprs: dict[float, str] = {}
         self._state_law = True
         self._N = 0
@@ -525,6 +544,9 @@ class McapLogger:
             if j in self._errors_at:
                 self._slots.append(next(norms))
         self._slots.append(n + sc.N)
+        self._pieces = tuple(p.encode() for p in self._template.split("%s"))
+        self._slots_i32 = np.array(self._slots, dtype=np.int32)
+        self._sizes_i32 = np.array(self._sizes, dtype=np.int32)
         self._flush()
 
     def step_complete(self, k: int, rec: StepRecord) -> None:
@@ -592,7 +614,24 @@ class McapLogger:
 
         None when the general encoder must take the step: a vector that is not a 1-d
         float64 array of the channel's size, or a value (or e's norm) that is not finite.
+        The compiled ``fill`` (when built) writes the same bytes in one call; what it
+        declines comes here.
         """
+        fill = _FILL
+        if fill is not None:
+            try:
+                vectors = [r, yr, *chain.from_iterable(zip(*self._agent_signals(rec)))]
+                errors = [*map(_tolist, map(vectors.__getitem__, self._errors_at))]
+                extra = [*starmap(math.hypot, errors)]
+                extra.append(max(map(abs, chain.from_iterable(errors)), default=0.0))
+            except (AttributeError, TypeError, IndexError):
+                pass
+            else:
+                out = fill(
+                    self._pieces, self._slots_i32, self._sizes_i32, head.encode(), vectors, extra
+                )
+                if out is not None:
+                    return out  # type: ignore[no-any-return]
         try:
             vectors = [r, yr, *chain.from_iterable(zip(*self._agent_signals(rec)))]
             if set(map(_dtype, vectors)) != _FLOAT64:

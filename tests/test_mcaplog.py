@@ -630,12 +630,31 @@ def _reference_payload(k: int, t: float, values, norm=None, *, scalar: bool = Fa
     return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
 
 
-@pytest.mark.parametrize("threaded, repr_cache", [(False, 4096), (True, 4096), (False, 40)])
-def test_every_payload_is_the_json_the_format_defines(
-    tmp_path, paper_output, monkeypatch, threaded, repr_cache
-):
+@pytest.mark.skipif(
+    os.environ.get("BIPFORM_NATIVE_LOG") == "0", reason="compiled step payloads turned off"
+)
+def test_native_step_payloads_are_built():
+    """The install builds orchestrator/_logfast.c (setup.py): the runs and the tests use it."""
     from bipform.orchestrator import mcaplog
 
+    assert mcaplog._FILL is not None
+
+
+@pytest.mark.parametrize(
+    "threaded, repr_cache, native",
+    [(False, 4096, True), (True, 4096, True), (False, 4096, False), (False, 40, False)],
+)
+def test_every_payload_is_the_json_the_format_defines(
+    tmp_path, paper_output, monkeypatch, threaded, repr_cache, native
+):
+    """Every payload, the compiled ``fill`` and the Python template path alike, is the JSON
+    the format defines (json.dumps of the reference object), edge cases included."""
+    from bipform.orchestrator import mcaplog
+
+    if native and mcaplog._FILL is None:
+        pytest.skip("orchestrator/_logfast.c is not built here (or BIPFORM_NATIVE_LOG=0)")
+    if not native:
+        monkeypatch.setattr(mcaplog, "_FILL", None)
     monkeypatch.setattr(mcaplog, "_REPR_CACHE", repr_cache)  # 40: cleared at every step
     d = design(paper_output)
     K = 12
@@ -653,6 +672,10 @@ def test_every_payload_is_the_json_the_format_defines(
     edit(5, e=[np.array([-0.0, 0.0])] * 6, u=[v.astype(np.float32) for v in recs[5].u])
     edit(6, r=recs[6].r.reshape(-1, 1), x=[v.tolist() for v in recs[6].x])  # other shapes
     edit(7, eta=[v.astype(np.int64) for v in recs[7].eta])
+    # texts repr must write: exponents, subnormals, integral values, the shortest round trip
+    odd = [np.array([1e16, -2.5e-310]), np.array([123456789012345678.0, 0.1 + 0.2])]
+    edit(9, y=odd + recs[9].y[2:], u=[np.array([-0.0, 5e-324])] + recs[9].u[1:])
+    edit(10, x=[v[::-1] for v in recs[10].x])  # views with a negative stride
     path = tmp_path / "p.mcap"
     with McapLogger(path, threaded=threaded) as lg:
         lg.start(refsim_run_info(paper_output, d, steps=K))
