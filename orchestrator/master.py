@@ -10,8 +10,9 @@ One step k (ARCHITECTURE.md):
 5. the step is complete: ``observer.step_complete(k, record)`` (MCAP log, progress bar).
    The observers get step k while the controllers work on step k + 1: the transport calls
    them (``exchange(..., meanwhile=...)``) once step k + 1's messages are out, so the log's
-   CPU time overlaps the controllers' instead of lengthening the lock-step; the last step,
-   and the last complete one of a failed run, are handed over before the observers finish.
+   CPU time overlaps the controllers' instead of lengthening the lock-step; the step's
+   record (y_r(k), the errors e_i(k)) is built there too. The last step, and the last
+   complete one of a failed run, are handed over before the observers finish.
 
 Steps 1, 3 and 4 are phases of a :class:`~bipform.orchestrator.plants.PlantBatch` over the
 leader and the followers: one call into the compiled stepper serves every local FMU.
@@ -38,7 +39,7 @@ from ..agents.laws import agent_configs
 from ..agents.model import Law, Scenario
 from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord
 from .plants import FmuPlant, Plant, PlantBatch, fmu_variables
-from .transport import ControllerTransport, LocalTransport, RunSetup
+from .transport import AgentReply, ControllerTransport, LocalTransport, RunSetup
 
 __all__ = ["CertificateError", "Participants", "build_plants", "run", "new_run_id", "versions"]
 
@@ -260,11 +261,30 @@ def run(
     deltas = [f.delta for f in scenario.followers]
     leader, fol = participants.leader, participants.followers
     started: list[Observer] = []
-    pending: list[StepRecord] = []  # the complete step the observers have not had yet
+    state_law = law == "state"
+    # the complete steps the observers have not had yet, as the loop left them: (k, r, the
+    # followers' get(), their outputs y(k), the replies); their record (y_r, e) is built in
+    # complete(), which the transport calls while the agents compute the next step
+    pending: list[tuple[int, np.ndarray, list, list, Sequence[AgentReply]]] = []
+    last_e: list[np.ndarray] | None = None
 
     def complete() -> None:
+        nonlocal last_e
         while pending:
-            rec = pending.pop(0)
+            k, r, pre, ys, replies = pending.pop(0)
+            yr = Cr @ r
+            e = [y - di * yr - de for y, di, de in zip(ys, d, deltas)]
+            rec = StepRecord(
+                k=k,
+                r=r,
+                x=[x for _, x in pre],
+                y=ys,
+                u=[rep.u for rep in replies],
+                eta=[rep.eta for rep in replies],
+                xhat=None if state_law else [rep.xhat for rep in replies],  # type: ignore[misc]
+                e=e,
+            )
+            last_e = e
             for ob in started:
                 ob.step_complete(rec.k, rec)
 
@@ -284,31 +304,16 @@ def run(
         plants = PlantBatch([leader, *fol])
         transport.start(setup)
         t0 = time.perf_counter()  # the rate counts the lock-step loop, not the join
-        state_law = law == "state"
         y_prev: list[np.ndarray | None] = [None] * len(fol)
         no_input = np.zeros(0)  # the leader takes no input
-        last_e = None
         for k in range(K):
             (_, r), *pre = plants.get()
             meas = [x for _, x in pre] if state_law else y_prev
             replies = transport.exchange(k, r, meas, meanwhile=complete)
             _, *ys = plants.set_inputs([no_input, *(rep.u for rep in replies)])
-            yr = Cr @ r
-            e = [y - di * yr - de for y, di, de in zip(ys, d, deltas)]
             plants.do_step(k)
-            rec = StepRecord(
-                k=k,
-                r=r,
-                x=[x for _, x in pre],
-                y=ys,
-                u=[rep.u for rep in replies],
-                eta=[rep.eta for rep in replies],
-                xhat=None if state_law else [rep.xhat for rep in replies],  # type: ignore[misc]
-                e=e,
-            )
-            pending.append(rec)
+            pending.append((k, r, pre, ys, replies))
             y_prev = list[np.ndarray | None](ys)
-            last_e = e
         complete()
         k = K
         result.status = "ok"
