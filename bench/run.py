@@ -135,9 +135,7 @@ def measure(row: str, scen: str, steps: int) -> dict:
         import zenoh_bench  # type: ignore[import-not-found]
 
         zenoh_bench._SCENARIO["agents"] = 0 if scen == "paper" else N
-        rate = zenoh_bench.bare_row(
-            steps, 50, _agents_per_process(N), signed=row == "bare_signed"
-        )
+        rate = zenoh_bench.bare_row(steps, 50, _agents_per_process(N), signed=row == "bare_signed")
         dt = steps / rate
     else:
         raise SystemExit(f"unknown row {row!r}")
@@ -206,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
             if "fmu_step_us" in ok[0]:
                 med["fmu_step_us"] = statistics.median(r["fmu_step_us"] for r in ok)
             med.update(row=row, scenario=scen, N=ok[0]["N"], steps=ok[0]["steps"], repeats=len(ok))
+            med["runs_steps_per_s"] = [round(r["steps_per_s"], 1) for r in ok]  # the spread
             table.append(med)
             print(f"{scen:>6} {row:>10}: {med['steps_per_s']:10.1f} steps/s", file=sys.stderr)
     _print_table(table)
@@ -247,9 +246,7 @@ def _print_table(table: list[dict]) -> None:
         if full and signed and "error" not in full and "error" not in signed:
             parts.append(f"full/bare_signed = {full['steps_per_s'] / signed['steps_per_s']:.2f}")
         if bare and signed and "error" not in bare and "error" not in signed:
-            parts.append(
-                f"bare_signed/bare = {signed['steps_per_s'] / bare['steps_per_s']:.2f}"
-            )
+            parts.append(f"bare_signed/bare = {signed['steps_per_s'] / bare['steps_per_s']:.2f}")
         loc, lc = by.get((scen, "local")), by.get((scen, "libcosim"))
         if loc and lc and "fmu_step_us" in loc and "fmu_step_us" in lc:
             parts.append(
