@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import bipform.orchestrator.master as master
 import numpy as np
 import pytest
@@ -309,6 +311,13 @@ def test_fmu_failing_set_inputs_in_the_batch_names_the_step(paper, tmp_path, mon
     assert_same_records(a.records, b.records)
 
 
+_NEEDS_NATIVE_BATCH = pytest.mark.skipif(
+    os.environ.get("BIPFORM_NATIVE_BATCH") == "0",
+    reason="compares with the compiled batched stepper, turned off by BIPFORM_NATIVE_BATCH=0",
+)
+
+
+@_NEEDS_NATIVE_BATCH
 def test_without_a_compiler_the_plants_are_stepped_one_by_one(paper, tmp_path, monkeypatch):
     import warnings
 
@@ -388,6 +397,7 @@ def test_mixed_batch_with_a_plant_without_fmu(law, tmp_path, monkeypatch):
         ]
 
 
+@_NEEDS_NATIVE_BATCH
 def test_a_failing_plant_stops_the_batch_in_plant_order(paper, tmp_path):
     class Failing(NumpyPlant):
         def do_step(self, k):
