@@ -295,6 +295,11 @@ def _versions(extra: Mapping[str, str]) -> dict[str, str]:
         out[pkg] = _version(pkg)
     out["python"] = platform.python_version()
     out["platform"] = platform.platform()
+    # the orchestrator's compiled paths (same bytes either way; they matter for speed)
+    from ..agents import wire
+
+    native = [name for name, on in (("wire", wire.NATIVE), ("log", _FILL is not None)) if on]
+    out["bipform_native"] = ",".join(native) or "none"
     out.update({str(k): str(v) for k, v in extra.items()})
     return out
 

@@ -161,6 +161,11 @@ def test_metadata_and_attachments(state_log, paper):
     sc = log.scenario()
     assert sc.name == paper.name and np.array_equal(sc.followers[3].A, paper.followers[3].A)
     assert log.versions["numpy"] == np.__version__
+    from bipform.agents import wire
+    from bipform.orchestrator import mcaplog
+
+    native = [n for n, on in (("wire", wire.NATIVE), ("log", mcaplog._FILL is not None)) if on]
+    assert log.versions["bipform_native"] == (",".join(native) or "none")
     assert log.channels["/agent/2/x"].schema_name == "bipform.State"
     assert log.channels["/agent/2/x"].schema_encoding == "jsonschema"
     assert log.channels["/agent/2/x"].metadata == {
