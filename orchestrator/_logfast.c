@@ -17,6 +17,15 @@
  * in a direct-mapped cache keyed by the value's bits between calls (values repeat from step to
  * step: about 70 % of the paper example's). None when a vector is not a 1-d float64 buffer
  * of its size, or a value is not finite.
+ *
+ *   frame(channel_ids, payloads, sequence, log_time, publish_time, offset)
+ *       -> (records: bytes, starts: list[int]) | None
+ *
+ * The MCAP Message records of McapWriter.add_messages (orchestrator/mcapwrite.py): per
+ * (channel id, payload) opcode 0x05, record length u64, channel id u16, sequence u32,
+ * log time u64, publish time u64, payload (all little endian), concatenated; starts[i] is
+ * offset plus the bytes before record i. None when an argument is out of its field's range
+ * or a payload is not bytes (the Python path then builds the records or raises).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -222,7 +231,87 @@ done:
     return result;
 }
 
+static void put_le(unsigned char *p, uint64_t v, int n)
+{
+    for (int i = 0; i < n; i++) p[i] = (unsigned char)(v >> (8 * i));
+}
+
+static PyObject *frame(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)mod;
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError,
+                        "frame(channel_ids, payloads, sequence, log_time, publish_time, offset)");
+        return NULL;
+    }
+    unsigned long long seq = PyLong_AsUnsignedLongLong(args[2]);
+    unsigned long long log_time = PyLong_AsUnsignedLongLong(args[3]);
+    unsigned long long pub_time = PyLong_AsUnsignedLongLong(args[4]);
+    Py_ssize_t offset = PyLong_AsSsize_t(args[5]);
+    if (PyErr_Occurred() || seq > UINT32_MAX || offset < 0) {
+        PyErr_Clear();
+        Py_RETURN_NONE;
+    }
+    PyObject *ids = PySequence_Fast(args[0], "channel_ids must be a sequence");
+    if (ids == NULL) return NULL;
+    PyObject *pays = PySequence_Fast(args[1], "payloads must be a sequence");
+    if (pays == NULL) {
+        Py_DECREF(ids);
+        return NULL;
+    }
+    PyObject *result = NULL, *records = NULL, *starts = NULL;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(pays);
+    if (PySequence_Fast_GET_SIZE(ids) != n) goto decline;
+    Py_ssize_t total = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *data = PySequence_Fast_GET_ITEM(pays, i);
+        if (!PyBytes_CheckExact(data)) goto decline;
+        total += 9 + 22 + PyBytes_GET_SIZE(data);
+    }
+    records = PyBytes_FromStringAndSize(NULL, total);
+    starts = PyList_New(n);
+    if (records == NULL || starts == NULL) goto done;
+    unsigned char *w = (unsigned char *)PyBytes_AS_STRING(records);
+    Py_ssize_t at = offset;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        long cid = PyLong_AsLong(PySequence_Fast_GET_ITEM(ids, i));
+        if (cid == -1 && PyErr_Occurred()) {
+            PyErr_Clear();
+            goto decline;
+        }
+        if (cid < 0 || cid > UINT16_MAX) goto decline;
+        PyObject *data = PySequence_Fast_GET_ITEM(pays, i);
+        Py_ssize_t len = PyBytes_GET_SIZE(data);
+        PyObject *start = PyLong_FromSsize_t(at);
+        if (start == NULL) goto done;
+        PyList_SET_ITEM(starts, i, start);
+        w[0] = 0x05;
+        put_le(w + 1, (uint64_t)(22 + len), 8);
+        put_le(w + 9, (uint64_t)cid, 2);
+        put_le(w + 11, seq, 4);
+        put_le(w + 15, log_time, 8);
+        put_le(w + 23, pub_time, 8);
+        memcpy(w + 31, PyBytes_AS_STRING(data), (size_t)len);
+        w += 31 + len;
+        at += 31 + len;
+    }
+    result = PyTuple_Pack(2, records, starts);
+    goto done;
+decline:
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    Py_XDECREF(records);
+    Py_XDECREF(starts);
+    Py_DECREF(ids);
+    Py_DECREF(pays);
+    return result;
+}
+
 static PyMethodDef module_methods[] = {
+    {"frame", (PyCFunction)(void (*)(void))frame, METH_FASTCALL,
+     "frame(channel_ids, payloads, sequence, log_time, publish_time, offset) -> "
+     "(records, starts), or None"},
     {"fill", (PyCFunction)(void (*)(void))fill, METH_FASTCALL,
      "fill(pieces, slots, sizes, head, vectors, extra) -> the step's payloads, or None"},
     {NULL, NULL, 0, NULL},

@@ -32,6 +32,7 @@ of a file.
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 from collections import Counter
@@ -59,6 +60,21 @@ _RECORD = struct.Struct("<BQ").pack  # opcode, content length
 # time, publish time
 _MESSAGE_FRAMING = struct.Struct("<BQHIQQ").pack
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
+
+
+def _native_frame() -> Callable[..., tuple[bytes, list[int]] | None] | None:
+    """The compiled Message framing (orchestrator/_logfast.c ``frame``), or None: not built,
+    or turned off with ``BIPFORM_NATIVE_LOG=0``. Same bytes as the Python path."""
+    if os.environ.get("BIPFORM_NATIVE_LOG", "1") == "0":
+        return None
+    try:
+        from ._logfast import frame  # type: ignore[import-not-found]
+    except ImportError:
+        return None
+    return frame  # type: ignore[no-any-return]
+
+
+_FRAME = _native_frame()
 _INDEX_HEAD = struct.Struct("<BQHI").pack  # opcode, length, channel id, entries' byte length
 _CHUNK_HEAD = struct.Struct("<QQQI").pack  # start time, end time, uncompressed size, crc
 _CHUNK_INDEX_HEAD = struct.Struct("<QQQQ").pack  # start, end time, chunk offset, length
@@ -267,23 +283,32 @@ class McapWriter:
             raise ValueError(f"MCAP writer: {len(channel_ids)} channel ids for {n} messages")
         if not n:
             return
-        lengths = list(map(add, map(len, payloads), repeat(_MESSAGE_FIXED, n)))
-        records: list[bytes] = [b""] * (2 * n)  # (framing, payload) per message
-        records[0::2] = map(
-            _MESSAGE_FRAMING,
-            repeat(_MESSAGE, n),
-            lengths,
-            channel_ids,
-            repeat(sequence, n),
-            repeat(log_time, n),
-            repeat(publish_time, n),
-        )
-        records[1::2] = payloads
         chunk = self._chunk
-        # record starts: each record is its content plus opcode and length (9 bytes)
-        starts = list(accumulate(map(add, lengths, repeat(9, n)), initial=len(chunk)))
-        starts.pop()
-        chunk += b"".join(records)
+        framed = (
+            None
+            if _FRAME is None
+            else _FRAME(channel_ids, payloads, sequence, log_time, publish_time, len(chunk))
+        )
+        if framed is not None:
+            block, starts = framed
+            chunk += block
+        else:
+            lengths = list(map(add, map(len, payloads), repeat(_MESSAGE_FIXED, n)))
+            records: list[bytes] = [b""] * (2 * n)  # (framing, payload) per message
+            records[0::2] = map(
+                _MESSAGE_FRAMING,
+                repeat(_MESSAGE, n),
+                lengths,
+                channel_ids,
+                repeat(sequence, n),
+                repeat(log_time, n),
+                repeat(publish_time, n),
+            )
+            records[1::2] = payloads
+            # record starts: each record is its content plus opcode and length (9 bytes)
+            starts = list(accumulate(map(add, lengths, repeat(9, n)), initial=len(chunk)))
+            starts.pop()
+            chunk += b"".join(records)
         self._batches.append((tuple(channel_ids), starts, log_time))
         if self._chunk_messages:
             self._chunk_start = min(self._chunk_start, log_time)

@@ -8,6 +8,7 @@ import json
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -415,7 +416,18 @@ def _same_calls(w, ours: bool) -> None:
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
 @pytest.mark.parametrize("message_index", [True, False])
-def test_writer_writes_the_bytes_of_the_mcap_package_writer(compression, message_index):
+@pytest.mark.parametrize("native", [True, False])
+def test_writer_writes_the_bytes_of_the_mcap_package_writer(
+    compression, message_index, native, monkeypatch
+):
+    """Byte for byte what the mcap package writes, with the compiled Message framing
+    (orchestrator/_logfast.c ``frame``) and without it."""
+    from bipform.orchestrator import mcapwrite
+
+    if native and mcapwrite._FRAME is None:
+        pytest.skip("orchestrator/_logfast.c is not built here (or BIPFORM_NATIVE_LOG=0)")
+    if not native:
+        monkeypatch.setattr(mcapwrite, "_FRAME", None)
     kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
     index = IndexType.ALL if message_index else IndexType.ALL & ~IndexType.MESSAGE
     ref, ours = io.BytesIO(), io.BytesIO()
@@ -640,9 +652,9 @@ def _reference_payload(k: int, t: float, values, norm=None, *, scalar: bool = Fa
 )
 def test_native_step_payloads_are_built():
     """The install builds orchestrator/_logfast.c (setup.py): the runs and the tests use it."""
-    from bipform.orchestrator import mcaplog
+    from bipform.orchestrator import mcaplog, mcapwrite
 
-    assert mcaplog._FILL is not None
+    assert mcaplog._FILL is not None and mcapwrite._FRAME is not None
 
 
 @pytest.mark.parametrize(
@@ -737,3 +749,28 @@ def test_a_failing_writer_thread_is_reported_at_the_next_step(tmp_path, paper, m
     log = read_log(path)  # the chunk that failed is missing; the file is still whole
     assert not log.truncated and log.result["status"] == "error"
     assert log.complete_steps() < lg.steps_logged
+
+
+def test_native_framing_declines_what_the_python_path_judges():
+    """frame() hands back None for what does not fit a Message record's fields; add_messages
+    then takes the Python path, which raises as before."""
+    from bipform.orchestrator import mcapwrite
+
+    frame = mcapwrite._FRAME
+    if frame is None:
+        pytest.skip("orchestrator/_logfast.c is not built here (or BIPFORM_NATIVE_LOG=0)")
+    records, starts = frame((1, 2), [b"ab", b""], 7, 10, 11, 100)
+    assert starts == [100, 100 + 31 + 2]
+    want = struct.pack("<BQHIQQ", 5, 22 + 2, 1, 7, 10, 11) + b"ab"
+    want += struct.pack("<BQHIQQ", 5, 22, 2, 7, 10, 11)
+    assert records == want
+    assert frame((70000,), [b"x"], 0, 0, 0, 0) is None  # channel id beyond u16
+    assert frame((1,), [b"x"], 2**32, 0, 0, 0) is None  # sequence beyond u32
+    assert frame((1,), [b"x"], 0, -1, 0, 0) is None  # negative time
+    assert frame((1,), [bytearray(b"x")], 0, 0, 0, 0) is None  # not bytes
+    assert frame((1, 2), [b"x"], 0, 0, 0, 0) is None  # counts differ
+    w = McapWriter(io.BytesIO())
+    w.start()
+    c = w.register_channel("/a", "json", 0)
+    with pytest.raises(struct.error):
+        w.add_messages((c,), [b"{}"], -1, 0, 0)
