@@ -1,9 +1,9 @@
 """The compiled parts of the package: the step path of the wire protocol
-(agents/_wirefast.c, on OpenSSL's SHA-256) and the MCAP logger's step payloads
-(orchestrator/_logfast.c). Both are optional: without a C compiler, the Python headers or
-OpenSSL's headers the install goes on, and agents/wire.py and orchestrator/mcaplog.py use
-their Python paths, which give the same bytes and verdicts. Everything else is declared in
-pyproject.toml."""
+(agents/_wirefast.c, on OpenSSL's SHA-256) and the MCAP logger's step payloads and Message
+records (orchestrator/_logfast.c). Both are optional: without a C compiler, the Python
+headers or OpenSSL's headers the install goes on, and agents/wire.py,
+orchestrator/mcaplog.py and orchestrator/mcapwrite.py use their Python paths, which give
+the same bytes and verdicts. Everything else is declared in pyproject.toml."""
 
 from setuptools import Extension, setup
 
