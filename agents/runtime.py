@@ -485,6 +485,18 @@ def _callback(q: queue.SimpleQueue, tag: int, slot: int) -> zenoh.handlers.Callb
     return zenoh.handlers.Callback(on_sample, indirect=False)
 
 
+def _meas_stream(v: Verifier, cfg: AgentConfig) -> FloatStream:
+    """Agent ``cfg.i``'s MEAS checker: x_i(k) (law 16), or y_i(k-1) and none at k = 0 (law 50)."""
+    if cfg.law == "state":
+        return v.float_stream(Kind.MEAS, 0, cfg.i, int(cfg.K1.shape[1]))
+    p = 0 if cfg.C is None else int(cfg.C.shape[0])
+
+    def n_floats(k: int) -> int:
+        return 0 if k == 0 else p
+
+    return v.float_stream(Kind.MEAS, 0, cfg.i, p, n_floats=n_floats)
+
+
 @dataclass
 class _Hosted:
     """One hosted agent: its keys, configuration, controller and verifier."""
@@ -496,9 +508,11 @@ class _Hosted:
     pub_u: Any
     neighbours: tuple[int, ...]
     join_need: frozenset[int]
-    n_meas_state: int
-    n_meas_output: int
-    h: int
+    # the step path's checkers and encoders (agents/wire.py FloatStream / FloatEncoder)
+    eta_in: dict[int, FloatStream]
+    meas_in: FloatStream
+    u_out: FloatEncoder
+    eta_out: FloatEncoder
     meas: dict[int, np.ndarray | None] = field(default_factory=dict)
     etas: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)
     u_sent: bool = False
@@ -509,20 +523,10 @@ class _Hosted:
     expired: set[int] = field(default_factory=set)  # hold-last links past their timeout at k
     last: dict[int, tuple[int, np.ndarray]] = field(default_factory=dict)  # hold-last: k', eta_j
     held: dict[int, list[tuple[int, int]]] = field(default_factory=dict)  # j -> [(k, k')]
-    # the step path's encoders and checkers (agents/wire.py FloatEncoder / FloatStream)
-    eta_in: dict[int, FloatStream] = field(default_factory=dict)
-    meas_in: FloatStream | None = None
-    u_out: FloatEncoder | None = None
-    eta_out: FloatEncoder | None = None
 
     @property
     def i(self) -> int:
         return self.cfg.i
-
-    def n_meas(self, k: int) -> int:
-        if self.cfg.law == "state":
-            return self.n_meas_state
-        return 0 if k == 0 else self.n_meas_output
 
 
 class PeerProcess:
@@ -751,10 +755,12 @@ class PeerProcess:
             self._injector = Injector(self.inject, self.name)
         for slot, cfg in enumerate(configs):
             h = int(cfg.eta0.shape[0])
+            n_x = 0 if cfg.xhat0 is None else int(cfg.xhat0.shape[0])
+            v = Verifier(self._secret, self.keys.run_id, role=f"agent {cfg.i}")
             hosted = _Hosted(
                 cfg=cfg,
                 ctl=AgentController(cfg),
-                verifier=Verifier(self._secret, self.keys.run_id, role=f"agent {cfg.i}"),
+                verifier=v,
                 pub_eta=s.declare_publisher(
                     self.keys.eta(cfg.i),
                     congestion_control=block,
@@ -763,19 +769,13 @@ class PeerProcess:
                 pub_u=s.declare_publisher(self.keys.u(cfg.i), congestion_control=block),
                 neighbours=cfg.neighbours,
                 join_need=frozenset(j for j in cfg.neighbours if j != 0),
-                n_meas_state=int(cfg.K1.shape[1]),
-                n_meas_output=0 if cfg.C is None else int(cfg.C.shape[0]),
-                h=h,
+                eta_in={j: v.float_stream(Kind.ETA, j, j, h) for j in cfg.neighbours},
+                meas_in=_meas_stream(v, cfg),
+                u_out=self.signer.float_stream(Kind.U, cfg.i, cfg.i, cfg.m + h + n_x),
+                eta_out=self.signer.float_stream(Kind.ETA, cfg.i, cfg.i, h),
                 timeouts={j: (p, t) for j, p, t in cfg.link_policy if j in cfg.neighbours},
             )
             self._timed = self._timed or bool(hosted.timeouts)
-            v = hosted.verifier
-            hosted.eta_in = {j: v.float_stream(Kind.ETA, j, j, h) for j in cfg.neighbours}
-            n_usual = hosted.n_meas_state if cfg.law == "state" else hosted.n_meas_output
-            hosted.meas_in = v.float_stream(Kind.MEAS, 0, cfg.i, n_usual, n_floats=hosted.n_meas)
-            n_x = 0 if cfg.xhat0 is None else int(cfg.xhat0.shape[0])
-            hosted.u_out = self.signer.float_stream(Kind.U, cfg.i, cfg.i, cfg.m + h + n_x)
-            hosted.eta_out = self.signer.float_stream(Kind.ETA, cfg.i, cfg.i, h)
             self._keep += [hosted.pub_eta, hosted.pub_u]
             if self._injector is not None:
                 hosted.pub_u = InjectedPublisher(hosted.pub_u, self.keys.u(cfg.i), self._injector)
@@ -1016,7 +1016,7 @@ class PeerProcess:
         return out
 
     def _publish_eta(self, h: _Hosted, k: int, eta: np.ndarray, flags: int = 0) -> None:
-        if flags or h.eta_out is None:
+        if flags:
             data = self.signer.floats(Kind.ETA, h.i, h.i, k, eta, flags=flags)
         else:
             data = h.eta_out.encode(k, eta)
@@ -1052,7 +1052,6 @@ class PeerProcess:
 
     def _on_meas(self, h: _Hosted, data: bytes) -> None:
         k0 = h.ctl.k
-        assert h.meas_in is not None
         got = h.meas_in.verify(data, k0, k0 + 1)
         if got is None:
             return
@@ -1073,7 +1072,6 @@ class PeerProcess:
                     u = ctl.control(k, meas)
                 except Exception as exc:
                     self._fail(h, k, exc)
-                assert h.u_out is not None
                 h.pub_u.put(h.u_out.encode(k, u, ctl.eta, ctl.xhat))
                 h.u_sent = True
                 if h.timeouts:

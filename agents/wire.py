@@ -237,7 +237,6 @@ _isfinite = np.isfinite
 _all = np.logical_and.reduce
 _K_PACK = struct.Struct("<Q").pack
 _K_UNPACK = struct.Struct("<Q").unpack_from
-_L_PACK = struct.Struct("<I").pack
 _LITTLE = sys.byteorder == "little"  # ndarray.tobytes() is then already "<f8"
 
 
