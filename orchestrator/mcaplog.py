@@ -92,7 +92,7 @@ from mcap.stream_reader import StreamReader
 
 from ..agents.errors import BipformError
 from ..agents.model import Scenario
-from .mcapwrite import COMPRESSIONS, McapWriter, SealedChunk
+from .mcapwrite import COMPRESSIONS, NATIVE_LOG, McapWriter, SealedChunk
 from .observers import RunInfo, RunResult, StepRecord
 
 __all__ = [
@@ -130,19 +130,8 @@ _dtype = attrgetter("dtype")
 _FLOAT64 = {np.dtype(np.float64)}
 
 
-def _native_fill() -> Any:
-    """The compiled step payloads (orchestrator/_logfast.c ``fill``), or None: not built, or
-    turned off with ``BIPFORM_NATIVE_LOG=0``. Same bytes as the Python template path."""
-    if os.environ.get("BIPFORM_NATIVE_LOG", "1") == "0":
-        return None
-    try:
-        from ._logfast import fill  # type: ignore[import-not-found]
-    except ImportError:
-        return None
-    return fill
-
-
-_FILL = _native_fill()
+#: the compiled step payloads (mcapwrite.NATIVE_LOG), or None: the Python template path
+_FILL = None if NATIVE_LOG is None else NATIVE_LOG.fill
 
 
 class LogError(BipformError, ValueError):
@@ -622,35 +611,31 @@ class McapLogger:
         The compiled ``fill`` (when built) writes the same bytes in one call; what it
         declines comes here.
         """
-        fill = _FILL
-        if fill is not None:
-            try:
-                vectors = [r, yr, *chain.from_iterable(zip(*self._agent_signals(rec)))]
-                errors = [*map(_tolist, map(vectors.__getitem__, self._errors_at))]
-                extra = [*starmap(math.hypot, errors)]
-                extra.append(max(map(abs, chain.from_iterable(errors)), default=0.0))
-            except (AttributeError, TypeError, IndexError):
-                pass
-            else:
-                out = fill(
-                    self._pieces, self._slots_i32, self._sizes_i32, head.encode(), vectors, extra
-                )
-                if out is not None:
-                    return out  # type: ignore[no-any-return]
         try:
             vectors = [r, yr, *chain.from_iterable(zip(*self._agent_signals(rec)))]
+            # after the vectors' values: e_i's norms, then max_error
+            errors = [*map(_tolist, map(vectors.__getitem__, self._errors_at))]
+            extra = [*starmap(math.hypot, errors)]
+            extra.append(max(map(abs, chain.from_iterable(errors)), default=0.0))
+        except (AttributeError, TypeError, IndexError):  # not an array, 2-d, too few vectors
+            return None
+        fill = _FILL
+        if fill is not None:
+            template = (self._pieces, self._slots_i32, self._sizes_i32)
+            out = fill(*template, head.encode(), vectors, extra)
+            if out is not None:
+                return out  # type: ignore[no-any-return]
+        try:
             if set(map(_dtype, vectors)) != _FLOAT64:
                 return None
             lists = [*map(_tolist, vectors)]
             if list(map(len, lists)) != self._sizes:
                 return None
-            errors = list(map(lists.__getitem__, self._errors_at))
             values = list(chain.from_iterable(lists))
-            values += starmap(math.hypot, errors)  # the norms
-            values.append(max(map(abs, chain.from_iterable(errors)), default=0.0))
+            values += extra
             if not math.isfinite(sum(values)):  # NaN, inf (or a sum overflowing)
                 return None
-        except (AttributeError, TypeError):  # not an array, 0-d, 2-d (nested lists)
+        except (AttributeError, TypeError):  # not an array, 0-d
             return None
         # repr is the shortest round-trip text, what json.dumps writes for a float. Values
         # often repeat (within a step, from step to step): their texts are kept, except

@@ -40,7 +40,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import accumulate, chain, repeat
 from operator import add
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -62,19 +62,23 @@ _MESSAGE_FRAMING = struct.Struct("<BQHIQQ").pack
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
 
 
-def _native_frame() -> Callable[..., tuple[bytes, list[int]] | None] | None:
-    """The compiled Message framing (orchestrator/_logfast.c ``frame``), or None: not built,
-    or turned off with ``BIPFORM_NATIVE_LOG=0``. Same bytes as the Python path."""
+def _native_log() -> Any:
+    """The compiled log helpers (orchestrator/_logfast.c: ``frame`` for this writer, ``fill``
+    for McapLogger's step payloads), or None: not built, or turned off with
+    ``BIPFORM_NATIVE_LOG=0``. They give the same bytes as the Python paths."""
     if os.environ.get("BIPFORM_NATIVE_LOG", "1") == "0":
         return None
     try:
-        from ._logfast import frame  # type: ignore[import-not-found]
+        from . import _logfast  # type: ignore[attr-defined]
     except ImportError:
         return None
-    return frame  # type: ignore[no-any-return]
+    return _logfast
 
 
-_FRAME = _native_frame()
+NATIVE_LOG = _native_log()
+_FRAME: Callable[..., tuple[bytes, list[int]] | None] | None = (
+    None if NATIVE_LOG is None else NATIVE_LOG.frame
+)
 _INDEX_HEAD = struct.Struct("<BQHI").pack  # opcode, length, channel id, entries' byte length
 _CHUNK_HEAD = struct.Struct("<QQQI").pack  # start time, end time, uncompressed size, crc
 _CHUNK_INDEX_HEAD = struct.Struct("<QQQQ").pack  # start, end time, chunk offset, length
