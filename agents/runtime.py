@@ -90,6 +90,8 @@ __all__ = [
     "load_zenoh_configs",
     "close_session",
     "default_listen",
+    "queue_callback",
+    "token_callback",
     "EXIT_OK",
     "EXIT_ERROR",
     "INJECT_ENV",
@@ -476,7 +478,8 @@ _RESUME_HELPER = (
 )
 
 
-def _callback(q: queue.SimpleQueue, tag: int, slot: int) -> zenoh.handlers.Callback:
+def queue_callback(q: queue.SimpleQueue, tag: int, slot: int) -> zenoh.handlers.Callback:
+    """A subscriber callback on Zenoh's own thread: ``(tag, slot, payload bytes)`` onto ``q``."""
     put = q.put
 
     def on_sample(sample: zenoh.Sample) -> None:
@@ -648,10 +651,12 @@ class PeerProcess:
         s = self._session
         assert s is not None
         deadline = time.monotonic() + self.join_timeout
-        self._keep.append(s.declare_subscriber(self.keys.control, _callback(self._q, _EV_CTL, 0)))
+        self._keep.append(
+            s.declare_subscriber(self.keys.control, queue_callback(self._q, _EV_CTL, 0))
+        )
         self._keep.append(
             s.liveliness().declare_subscriber(
-                self.keys.alive_orchestrator, _callback_alive(self._q), history=True
+                self.keys.alive_orchestrator, token_callback(self._q, _EV_ALIVE), history=True
             )
         )
         alive = False
@@ -1247,12 +1252,12 @@ class _Interrupted(Exception):
         self.signum = signum
 
 
-def _callback_alive(q: queue.SimpleQueue) -> zenoh.handlers.Callback:
-    put = q.put
-    PUT = zenoh.SampleKind.PUT
+def token_callback(q: queue.SimpleQueue, tag: int) -> zenoh.handlers.Callback:
+    """A liveliness callback: ``(tag, 1 | 0, key)`` onto ``q`` as a token appears | goes."""
+    put, PUT = q.put, zenoh.SampleKind.PUT
 
     def on_token(sample: zenoh.Sample) -> None:
-        put((_EV_ALIVE, 1 if sample.kind == PUT else 0, b""))
+        put((tag, 1 if sample.kind == PUT else 0, str(sample.key_expr)))
 
     return zenoh.handlers.Callback(on_token, indirect=False)
 

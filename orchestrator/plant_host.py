@@ -366,21 +366,16 @@ class PlantHost:
     def _join(self) -> None:
         import zenoh
 
+        from ..agents.runtime import queue_callback, token_callback
+
         s = self._session
         keys = self.keys
         q = self._q
         deadline = time.monotonic() + self.join_timeout
-        self._keep.append(s.declare_subscriber(keys.control, _callback(q, _EV_CTL, 0)))
-        PUT = zenoh.SampleKind.PUT
-
-        def on_token(sample: zenoh.Sample) -> None:
-            q.put((_EV_ALIVE, 1 if sample.kind == PUT else 0, b""))
-
+        self._keep.append(s.declare_subscriber(keys.control, queue_callback(q, _EV_CTL, 0)))
         self._keep.append(
             s.liveliness().declare_subscriber(
-                keys.alive_orchestrator,
-                zenoh.handlers.Callback(on_token, indirect=False),
-                history=True,
+                keys.alive_orchestrator, token_callback(q, _EV_ALIVE), history=True
             )
         )
         while True:
@@ -407,7 +402,7 @@ class PlantHost:
             self._keep.append(
                 s.declare_subscriber(
                     keys.fmu_call(srv.index),
-                    _callback(q, _EV_CALL, srv.index),
+                    queue_callback(q, _EV_CALL, srv.index),
                     allowed_origin=zenoh.Locality.REMOTE,
                 )
             )
@@ -642,17 +637,6 @@ class _Interrupted(Exception):
     def __init__(self, signum: int) -> None:
         super().__init__(f"signal {signum}")
         self.signum = signum
-
-
-def _callback(q: queue.SimpleQueue, tag: int, slot: int) -> Any:
-    import zenoh
-
-    put = q.put
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        put((tag, slot, sample.payload.to_bytes()))
-
-    return zenoh.handlers.Callback(on_sample, indirect=False)
 
 
 # ------------------------------------------------------------------------------ command line

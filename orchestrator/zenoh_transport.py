@@ -99,6 +99,8 @@ from ..agents.runtime import (
     InjectSpec,
     close_session,
     make_zenoh_config,
+    queue_callback,
+    token_callback,
 )
 from ..agents.wire import (
     VERSION,
@@ -538,7 +540,7 @@ class ZenohTransport:
             self._keep.append(s.declare_subscriber(keys.u(cfg.i), self._u_callback(slot)))
         self._keep.append(
             s.liveliness().declare_subscriber(
-                keys.all_alive_agents, _token_cb(q, _EV_ALIVE), history=True
+                keys.all_alive_agents, token_callback(q, _EV_ALIVE), history=True
             )
         )
         self._pub_r = s.declare_publisher(keys.eta(0), congestion_control=block)
@@ -570,12 +572,14 @@ class ZenohTransport:
         keys = self.keys
         block = zenoh.CongestionControl.BLOCK
         for p, rp in sorted(self._rp_by_index.items()):
-            self._keep.append(s.declare_subscriber(keys.fmu_reply(p), _sample_cb(q, _EV_PLANT, p)))
+            self._keep.append(
+                s.declare_subscriber(keys.fmu_reply(p), queue_callback(q, _EV_PLANT, p))
+            )
             rp.pub = s.declare_publisher(keys.fmu_call(p), congestion_control=block)
             self._keep.append(rp.pub)
         self._keep.append(
             s.liveliness().declare_subscriber(
-                keys.all_alive_fmus, _token_cb(q, _EV_PALIVE), history=True
+                keys.all_alive_fmus, token_callback(q, _EV_PALIVE), history=True
             )
         )
 
@@ -1526,22 +1530,3 @@ class ZenohTransport:
 def _is_loopback(endpoint: str) -> bool:
     host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0]
     return host in ("127.0.0.1", "localhost", "[::1]") or host.startswith("127.")
-
-
-def _token_cb(q: queue.SimpleQueue, tag: int) -> zenoh.handlers.Callback:
-    """Liveliness: ``(tag, 1 | 0, key)`` onto the queue as a token appears | goes."""
-    put, PUT = q.put, zenoh.SampleKind.PUT
-
-    def on_token(sample: zenoh.Sample) -> None:
-        put((tag, 1 if sample.kind == PUT else 0, str(sample.key_expr)))
-
-    return zenoh.handlers.Callback(on_token, indirect=False)
-
-
-def _sample_cb(q: queue.SimpleQueue, tag: int, slot: int) -> zenoh.handlers.Callback:
-    put = q.put
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        put((tag, slot, sample.payload.to_bytes()))
-
-    return zenoh.handlers.Callback(on_sample, indirect=False)
