@@ -1,5 +1,6 @@
-"""What every long-lived bipform peer's command line shares (``bipform agent``,
-``bipform plant-host``, ``bipform router``): the Zenoh config flags and the serve loop."""
+"""What the bipform peers' command lines share (``bipform agent``, ``bipform plant-host``,
+``bipform router``; ``bipform run`` takes the Zenoh config flags): the Zenoh config flags and
+the serve loop of the long-lived peers."""
 
 from __future__ import annotations
 

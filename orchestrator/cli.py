@@ -14,6 +14,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ..agents.cli_common import add_zenoh_config_args
+
 __all__ = ["main"]
 
 DESCRIPTION = """\
@@ -163,30 +165,13 @@ def _parser() -> argparse.ArgumentParser:
         help="Zenoh endpoint to listen on (default tcp/127.0.0.1:<free port>)",
     )
     r.add_argument(
-        "-c",
-        "--config",
-        action="append",
-        default=None,
-        metavar="FILE",
-        help="Zenoh JSON5 config (TLS / mTLS, user-password, access control), passed to "
-        "Zenoh unchanged; repeatable: later files layer what they change on top",
-    )
-    r.add_argument(
         "-m",
         "--mode",
         choices=["peer", "client"],
         default=None,
         help="Zenoh session mode (default peer; client: through a router)",
     )
-    ms = r.add_mutually_exclusive_group()
-    ms.add_argument(
-        "--no-multicast-scouting",
-        dest="multicast",
-        action="store_false",
-        default=None,
-        help="disable multicast scouting (the default without -c)",
-    )
-    ms.add_argument("--multicast-scouting", dest="multicast", action="store_true")
+    add_zenoh_config_args(r)
     r.add_argument(
         "--agent-connect",
         action="append",
