@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 
 .PHONY: demo test lint bench clean venv
 
-$(VENV)/.stamp-base: pyproject.toml setup.py agents/_wirefast.c orchestrator/_logfast.c
+$(VENV)/.stamp-base: pyproject.toml setup.py agents/peer/_wirefast.c orchestrator/log/_logfast.c
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -e .
 	touch $@
@@ -28,9 +28,9 @@ test: $(VENV)/.stamp-test
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 lint: $(VENV)/.stamp-test
-	$(VENV)/bin/ruff check agents orchestrator fmus tests
-	$(VENV)/bin/ruff format --check agents orchestrator fmus tests
-	$(VENV)/bin/mypy agents orchestrator fmus
+	$(VENV)/bin/ruff check bipform agents orchestrator fmus tests
+	$(VENV)/bin/ruff format --check bipform agents orchestrator fmus tests
+	$(VENV)/bin/mypy bipform agents orchestrator fmus
 
 bench: $(VENV)/.stamp-test
 	$(PY) bench/run.py

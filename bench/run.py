@@ -36,7 +36,7 @@ ROWS = ("refsim", "local", "libcosim", "bare", "bare_signed", "full", "full_nolo
 
 
 def _scenario(name: str):
-    from bipform.agents.generate import generate_scenario
+    from bipform.agents.control.generate import generate_scenario
     from bipform.orchestrator.spec import load_scenario
 
     if name == "paper":
@@ -46,8 +46,8 @@ def _scenario(name: str):
 
 
 def _native_wire() -> bool:
-    """Whether the agents and the orchestrator sign and check in C (agents/_wirefast.c)."""
-    from bipform.agents import wire
+    """Whether the agents and the orchestrator sign and check in C (agents/peer/_wirefast.c)."""
+    from bipform.agents.peer import wire
 
     return wire.NATIVE
 
@@ -59,14 +59,14 @@ def _agents_per_process(N: int) -> int:
 def measure(row: str, scen: str, steps: int) -> dict:
     """Run one row once in this process; returns figures."""
     import numpy as np
-    from bipform.agents.design import design
+    from bipform.agents.control.design import design
 
     sc = _scenario(scen)
     d = design(sc)
     N = sc.N
     out: dict = {"row": row, "scenario": scen, "N": N, "steps": steps}
     if row == "refsim":
-        from bipform.agents.refsim import simulate
+        from bipform.agents.control.refsim import simulate
 
         simulate(sc, d, 5)
         t0 = time.perf_counter()
@@ -80,11 +80,11 @@ def measure(row: str, scen: str, steps: int) -> dict:
         observers = []
         transport = None
         if row.startswith("full"):
-            from bipform.orchestrator.zenoh_transport import ZenohTransport
+            from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
             transport = ZenohTransport(agents_per_process=_agents_per_process(N))
             if row == "full":
-                from bipform.orchestrator.mcaplog import McapLogger
+                from bipform.orchestrator.log.mcaplog import McapLogger
 
                 log = Path(tempfile.mkdtemp()) / "bench.mcap"
                 observers.append(McapLogger(str(log), threaded=True))
@@ -98,7 +98,7 @@ def measure(row: str, scen: str, steps: int) -> dict:
         if row == "local":
             # the FMU part of a step as the master runs it: the get, set and doStep phases of
             # its PlantBatch over every FMU, nothing else
-            from bipform.orchestrator.plants import PlantBatch
+            from bipform.orchestrator.plants.fmu import PlantBatch
 
             plants = [parts.leader, *parts.followers]
             for p in plants:

@@ -52,7 +52,7 @@ SPEC = ROOT / "specs" / "paper_example.toml"
 
 
 def _zenoh_config(listen, connect):
-    from bipform.agents.runtime import make_zenoh_config
+    from bipform.agents.peer.runtime import make_zenoh_config
 
     return make_zenoh_config(mode="peer", listen=listen, connect=connect, multicast_scouting=False)
 
@@ -71,8 +71,8 @@ def bare_agent(
     one lock), no arithmetic; no MAC, or (``signed``) the runtime's signing and checking of
     every step message and nothing else."""
     import zenoh
-    from bipform.agents.keys import RunKeys
-    from bipform.agents.wire import Kind, Signer, Verifier
+    from bipform.agents.peer.keys import RunKeys
+    from bipform.agents.peer.wire import Kind, Signer, Verifier
 
     n_meas, n_u, h = sizes
     keys = RunKeys(run)
@@ -225,12 +225,12 @@ _SCENARIO: dict[str, int] = {"agents": 0}
 
 def _paper():
     """The paper example, or (``--agents N``) a generated N-agent scenario."""
-    from bipform.agents.design import design
-    from bipform.agents.laws import agent_configs
+    from bipform.agents.control.design import design
+    from bipform.agents.control.laws import agent_configs
     from bipform.orchestrator.spec import load_scenario
 
     if _SCENARIO["agents"]:
-        from bipform.agents.generate import generate_scenario
+        from bipform.agents.control.generate import generate_scenario
 
         sc = generate_scenario(_SCENARIO["agents"], seed=1)
     else:
@@ -242,9 +242,9 @@ def bare_row(steps: int, warmup: int, per_process: int, signed: bool = False) ->
     """One repetition of the bare loop (``signed``: every step message signed and checked as
     the runtime does it); returns steps/s."""
     import zenoh
-    from bipform.agents.keys import RunKeys
-    from bipform.agents.wire import Kind, Signer, Verifier
-    from bipform.orchestrator.zenoh_transport import free_port
+    from bipform.agents.peer.keys import RunKeys
+    from bipform.agents.peer.wire import Kind, Signer, Verifier
+    from bipform.orchestrator.transports.zenoh_transport import free_port
 
     sc, configs = _paper()
     run = f"bare-{os.getpid()}-{time.monotonic_ns() % 10**6}"
@@ -373,7 +373,7 @@ def bare_row(steps: int, warmup: int, per_process: int, signed: bool = False) ->
 def transport_row(steps: int, warmup: int, per_process: int) -> float:
     """One repetition of the ZenohTransport exchange loop; returns steps/s."""
     from bipform.orchestrator.transport import RunSetup
-    from bipform.orchestrator.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
     sc, configs = _paper()
     r = np.array(sc.leader.r0, dtype=float)

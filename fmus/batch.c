@@ -1,7 +1,7 @@
 /*
  * batch.c -- the batched stepper: one call from Python serves every plant FMU of a phase.
  *
- * Python (bipform.orchestrator.plants.PlantBatch) fills one BatchPlant per FMU with the FMU's
+ * Python (bipform.orchestrator.plants.fmu.PlantBatch) fills one BatchPlant per FMU with the FMU's
  * own function pointers (taken from fmpy's loaded library), its instance, its value
  * references and its slices of two shared double buffers, then calls per lock step
  *

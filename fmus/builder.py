@@ -82,7 +82,7 @@ C_SOURCE_DIR = pathlib.Path(__file__).resolve().parent / "c"
 _COMMON_SOURCES = ("plant_model.c", "plant_common.c")
 _HEADERS = ("plant_model.h", "plant_common.h")
 _GLUE = {2: "fmi2_functions.c", 3: "fmi3_functions.c"}
-#: The batched stepper of :class:`~bipform.orchestrator.plants.PlantBatch` and the FMI headers
+#: The batched stepper of :class:`~bipform.orchestrator.plants.fmu.PlantBatch` and the FMI headers
 #: it includes (from fmpy).
 BATCH_SOURCE = pathlib.Path(__file__).resolve().parent / "batch.c"
 _BATCH_HEADERS = (

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..agents.cli_common import add_zenoh_config_args
+from ..agents.peer.cli_common import add_zenoh_config_args
 
 __all__ = ["main"]
 
@@ -281,12 +281,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     # delegated subcommands keep their own parsers (and --help)
     for name, target in (
-        ("agent", "bipform.agents.peer_main:agent_main"),
-        ("router", "bipform.orchestrator.router:router_main"),
-        ("plant-host", "bipform.orchestrator.plant_host:plant_host_main"),
-        ("verify", "bipform.orchestrator.verify:verify_main"),
-        ("plot", "bipform.orchestrator.plot:plot_main"),
-        ("fmus inspect", "bipform.orchestrator.thirdparty:inspect_main"),
+        ("agent", "bipform.agents.peer.main:agent_main"),
+        ("router", "bipform.orchestrator.transports.router:router_main"),
+        ("plant-host", "bipform.orchestrator.plants.host:plant_host_main"),
+        ("verify", "bipform.orchestrator.log.verify:verify_main"),
+        ("plot", "bipform.orchestrator.log.plot:plot_main"),
+        ("fmus inspect", "bipform.orchestrator.plants.thirdparty:inspect_main"),
     ):
         words = name.split()
         args0 = argv[1:] if argv[:1] == ["--debug"] else argv
@@ -314,7 +314,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("error: interrupted", file=sys.stderr)
         return 1
     except Exception as exc:
-        from ..agents.errors import BipformError
+        from ..errors import BipformError
 
         if args.debug:
             raise
@@ -354,7 +354,7 @@ def load_resolved(spec: str, *, quiet: bool = False):
 
     sc = load_scenario(spec)
     if any(f.fmu is not None for f in sc.followers):
-        from .thirdparty import resolve_scenario
+        from .plants.thirdparty import resolve_scenario
 
         sc = resolve_scenario(sc)
         if not quiet:
@@ -369,7 +369,7 @@ def load_resolved(spec: str, *, quiet: bool = False):
 
 
 def _design(args: argparse.Namespace) -> int:
-    from ..agents.design import design
+    from ..agents.control.design import design
 
     sc = load_resolved(args.spec)
     d = design(sc, args.law)
@@ -384,8 +384,8 @@ def _design(args: argparse.Namespace) -> int:
 def _simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from ..agents.design import design
-    from ..agents.refsim import simulate
+    from ..agents.control.design import design
+    from ..agents.control.refsim import simulate
 
     sc = load_resolved(args.spec)
     d = design(sc, args.law)
@@ -415,7 +415,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from ..agents.generate import generate_scenario
+    from ..agents.control.generate import generate_scenario
     from .spec import scenario_to_toml
 
     sc = generate_scenario(
@@ -467,7 +467,7 @@ def make_transport(args: argparse.Namespace):
         if opt("inject") is not None or opt("agent_inject") is not None:
             raise UsageError("--inject / --agent-inject need --transport zenoh (messages to delay)")
         return LocalTransport()
-    from .zenoh_transport import ZenohTransport
+    from .transports.zenoh_transport import ZenohTransport
 
     inject, agent_inject = _inject_options(args)
     link_policy = None
@@ -510,8 +510,8 @@ def _inject_options(
     given = opt("agent_inject")
     if text is None and not given:
         return None, None
-    from ..agents.peer_main import parse_agent_ids
-    from ..agents.runtime import InjectSpec
+    from ..agents.peer.main import parse_agent_ids
+    from ..agents.peer.runtime import InjectSpec
 
     try:
         spec = InjectSpec.parse(text, source=source)
@@ -554,8 +554,8 @@ def run_to_log(
     progress=True,
 ):
     """Load, run with the MCAP logger (and a progress bar), return (result, log path)."""
+    from .log.mcaplog import McapLogger
     from .master import run
-    from .mcaplog import McapLogger
     from .progress import ProgressBar
 
     sc = load_resolved(spec)
@@ -623,7 +623,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     """The paper's example end to end: design, co-simulate both laws, verify, plot."""
-    from ..agents.design import design
+    from ..agents.control.design import design
     from .spec import load_scenario
 
     specs = Path(__file__).resolve().parent.parent / "specs"
@@ -656,14 +656,14 @@ def _demo(args: argparse.Namespace) -> int:
             status = 1
             continue
         try:
-            from .verify import verify_log
+            from .log.verify import verify_log
         except ImportError:
             continue
         rep = verify_log(out)
         print(rep.table())
         status |= 0 if rep.ok else 1
         try:
-            from .plot import plot_log
+            from .log.plot import plot_log
 
             figs = plot_log(out, out_dir / "figs" / name)
             print("figures: " + ", ".join(str(f) for f in figs))

@@ -14,7 +14,7 @@ One step k (ARCHITECTURE.md):
    record (y_r(k), the errors e_i(k)) is built there too. The last step, and the last
    complete one of a failed run, are handed over before the observers finish.
 
-Steps 1, 3 and 4 are phases of a :class:`~bipform.orchestrator.plants.PlantBatch` over the
+Steps 1, 3 and 4 are phases of a :class:`~bipform.orchestrator.plants.fmu.PlantBatch` over the
 leader and the followers: one call into the compiled stepper serves every local FMU.
 
 A step whose doStep fails is not complete: the log holds steps 0..k-1 and the error names
@@ -32,13 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..agents.design import Design
-from ..agents.design import design as make_design
-from ..agents.errors import BipformError
-from ..agents.laws import agent_configs
-from ..agents.model import Law, Scenario
+from ..agents.control.design import Design
+from ..agents.control.design import design as make_design
+from ..agents.control.laws import agent_configs
+from ..agents.control.model import Law, Scenario
+from ..errors import BipformError
 from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord
-from .plants import FmuPlant, Plant, PlantBatch, fmu_variables
+from .plants.fmu import FmuPlant, Plant, PlantBatch, fmu_variables
 from .transport import AgentReply, ControllerTransport, LocalTransport, RunSetup
 
 __all__ = ["CertificateError", "Participants", "build_plants", "run", "new_run_id", "versions"]

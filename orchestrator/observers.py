@@ -13,8 +13,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ..agents.design import Design
-from ..agents.model import Law, Scenario
+from ..agents.control.design import Design
+from ..agents.control.model import Law, Scenario
 
 __all__ = ["FmuInfo", "RunInfo", "StepRecord", "RunResult", "Observer"]
 

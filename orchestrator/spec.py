@@ -1,4 +1,4 @@
-"""Scenario files (``specs/*.toml``) -> frozen :class:`~bipform.agents.model.Scenario`.
+"""Scenario files (``specs/*.toml``) -> frozen :class:`~bipform.agents.control.model.Scenario`.
 
 Every error names the file and the field path and says what was expected and what was found:
 ``specs/x.toml: followers[3].B: expected 4x2, got 4x3``.
@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from ..agents.graph import GraphError, analyse, links_from_laplacian
-from ..agents.model import (
+from ..agents.control.graph import GraphError, analyse, links_from_laplacian
+from ..agents.control.model import (
     DesignSettings,
     FmuRef,
     Follower,

@@ -11,9 +11,9 @@ Call order: ``start(setup)`` -> ``exchange(0, ...)`` -> ``exchange(1, ...)`` ...
 the master calls it before ``close`` when the run failed outside the transport (a plant, an
 observer, Ctrl-C), so the controllers are aborted with the reason.
 
-:class:`LocalTransport` runs every :class:`~bipform.agents.laws.AgentController` in this
+:class:`LocalTransport` runs every :class:`~bipform.agents.control.laws.AgentController` in this
 process: fast, for unit tests and ``--transport local``. The Zenoh transport (separate peers)
-is :mod:`bipform.orchestrator.zenoh_transport`.
+is :mod:`bipform.orchestrator.transports.zenoh_transport`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ..agents.laws import AgentConfig, AgentController
+from ..agents.control.laws import AgentConfig, AgentController
 
 __all__ = ["RunSetup", "AgentReply", "ControllerTransport", "LocalTransport"]
 

@@ -26,14 +26,15 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
-from bipform.agents.errors import ProtocolError
-from bipform.orchestrator.mcaplog import McapLogger, read_log
+from bipform.orchestrator.log.mcaplog import McapLogger, read_log
+
+from bipform.errors import ProtocolError
 
 ROOT = Path(__file__).resolve().parent.parent
 SPECS = ROOT / "specs"
 CONFORMANCE = ROOT / "tests" / "conformance"
 MINIMAL = CONFORMANCE / "minimal_agent.py"
-PEER_MAIN = (sys.executable, "-m", "bipform.agents.peer_main")
+PEER_MAIN = (sys.executable, "-m", "bipform.agents.peer.main")
 SECRET = bytes(range(40, 72))
 
 sys.path.insert(0, str(CONFORMANCE))
@@ -64,7 +65,7 @@ def reap(procs, timeout: float = 15.0) -> list[int | None]:
 
 
 def free_endpoint() -> str:
-    from bipform.orchestrator.zenoh_transport import free_port
+    from bipform.orchestrator.transports.zenoh_transport import free_port
 
     return f"tcp/127.0.0.1:{free_port()}"
 
@@ -95,7 +96,7 @@ def run_with_minimal_agent(spec: Path, replace: int, out: Path, tmp: Path, fmu_d
     the minimal agent; every agent started from the command line the orchestrator prints."""
     from bipform.orchestrator.master import run
     from bipform.orchestrator.spec import load_scenario
-    from bipform.orchestrator.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
     procs: dict[int, subprocess.Popen] = {}
     lines: list[str] = []
@@ -182,11 +183,11 @@ def test_minimal_agent_in_place_of_a_bipform_agent_gives_the_same_log(
 # -- versions ---------------------------------------------------------------------------------
 @pytest.mark.zenoh
 def test_minimal_agent_speaking_version_2_is_refused_naming_both_versions(tmp_path):
-    from bipform.agents.design import design
-    from bipform.agents.laws import agent_configs
+    from bipform.agents.control.design import design
+    from bipform.agents.control.laws import agent_configs
     from bipform.orchestrator.spec import load_scenario
     from bipform.orchestrator.transport import RunSetup
-    from bipform.orchestrator.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
     sc = load_scenario(SPECS / "paper_example.toml")
     run_id = "conformance-version"
@@ -307,10 +308,10 @@ def test_log_reader_reproduces_read_log_for_recorded_logs(name):
 
 
 def test_log_reader_on_nonfinite_and_truncated_logs(tmp_path, paper):
-    from bipform.agents.design import design
-    from bipform.agents.refsim import simulate
+    from bipform.agents.control.design import design
+    from bipform.agents.control.refsim import simulate
+    from bipform.orchestrator.log.testing import records_from_trajectory, refsim_run_info
     from bipform.orchestrator.observers import RunResult, StepRecord
-    from bipform.orchestrator.testing import records_from_trajectory, refsim_run_info
 
     d = design(paper)
     recs = records_from_trajectory(paper, d, simulate(paper, d, 40))
@@ -339,7 +340,7 @@ def test_log_reader_on_nonfinite_and_truncated_logs(tmp_path, paper):
 
 
 def test_log_reader_refuses_another_log_format(tmp_path, paper):
-    from bipform.orchestrator.testing import rewrite_log, write_refsim_log
+    from bipform.orchestrator.log.testing import rewrite_log, write_refsim_log
 
     src = write_refsim_log(tmp_path / "one.mcap", paper, steps=3)
 

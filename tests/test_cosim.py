@@ -7,13 +7,14 @@ import os
 import bipform.orchestrator.master as master
 import numpy as np
 import pytest
-from bipform.agents.design import design
-from bipform.agents.errors import BipformError, ParticipantError
-from bipform.agents.generate import generate_scenario
-from bipform.agents.refsim import simulate
+from bipform.agents.control.design import design
+from bipform.agents.control.generate import generate_scenario
+from bipform.agents.control.refsim import simulate
 from bipform.orchestrator.master import CertificateError, build_plants, run
-from bipform.orchestrator.plants import FmuPlant, PlantBatch
+from bipform.orchestrator.plants.fmu import FmuPlant, PlantBatch
 from bipform.orchestrator.transport import LocalTransport
+
+from bipform.errors import BipformError, ParticipantError
 
 pytestmark = pytest.mark.fmu
 
@@ -154,8 +155,8 @@ def test_participant_error_type_is_raised_by_plant(paper, tmp_path):
 
 
 def test_fmu_error_at_step_40_leaves_a_readable_log_of_steps_0_to_39(paper, tmp_path):
-    from bipform.orchestrator.mcaplog import McapLogger, read_log
-    from bipform.orchestrator.verify import verify_log
+    from bipform.orchestrator.log.mcaplog import McapLogger, read_log
+    from bipform.orchestrator.log.verify import verify_log
 
     parts = build_plants(paper, tmp_path)
     p = parts.followers[4]
@@ -260,7 +261,7 @@ class AtStep:
 def test_fmu_failing_doStep_in_the_batch_raises_the_per_plant_error(
     paper, fmi, tmp_path, monkeypatch
 ):
-    from bipform.orchestrator.mcaplog import McapLogger, read_log
+    from bipform.orchestrator.log.mcaplog import McapLogger, read_log
 
     def go():
         parts = build_plants(paper, tmp_path / "fmus", fmi_version=fmi)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from bipform.agents.design import design, exosystem, solve_regulator
-from bipform.agents.generate import generate_scenario
-from bipform.agents.laws import AgentController, agent_configs
-from bipform.agents.refsim import simulate
+from bipform.agents.control.design import design, exosystem, solve_regulator
+from bipform.agents.control.generate import generate_scenario
+from bipform.agents.control.laws import AgentController, agent_configs
+from bipform.agents.control.refsim import simulate
 from bipform.orchestrator.spec import load_scenario
 
 # Section IV, per axis: K1 = [k_p, k_v], K2 = [k_r1, k_r2], K3 = k_r1 (kron with I_2)
@@ -170,7 +170,7 @@ def test_generated_scenarios_with_cycles_pass_their_certificate(N, seed):
 def test_failed_assumption_names_agent_and_assumption(paper, change, law, match):
     from dataclasses import replace
 
-    from bipform.agents.design import DesignError
+    from bipform.agents.control.design import DesignError
 
     f = paper.followers[2]
     if change == "B":

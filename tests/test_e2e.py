@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from bipform.agents.generate import generate_scenario
+from bipform.agents.control.generate import generate_scenario
+from bipform.orchestrator.log.mcaplog import McapLogger, read_log
+from bipform.orchestrator.log.verify import verify_log
 from bipform.orchestrator.master import run
-from bipform.orchestrator.mcaplog import McapLogger, read_log
 from bipform.orchestrator.transport import LocalTransport
-from bipform.orchestrator.verify import verify_log
-from bipform.orchestrator.zenoh_transport import ZenohTransport
+from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
 pytestmark = [pytest.mark.fmu, pytest.mark.zenoh]
 

@@ -93,7 +93,7 @@ def leftovers(run_id: str) -> list[str]:
             continue
         text = b" ".join(args).decode("utf-8", "replace")
         if run_id in text and any(
-            s in text for s in ("bipform.agents.peer_main", "intruder.py", "harness.py")
+            s in text for s in ("bipform.agents.peer.main", "intruder.py", "harness.py")
         ):
             if not _gone(int(d.name)):
                 out.append(f"{d.name}: {text[:160]}")
@@ -231,7 +231,7 @@ def verify_cli(path: Path) -> dict[str, Any]:
 
 def assert_same_signals(ref_path: Path, path: Path, steps: int) -> None:
     """Every signal of steps 0..steps-1 is bit-identical in both logs."""
-    from bipform.orchestrator.mcaplog import expected_topics, read_log
+    from bipform.orchestrator.log.mcaplog import expected_topics, read_log
 
     ref, got = read_log(ref_path), read_log(path)
     assert got.complete_steps() >= steps
@@ -334,7 +334,7 @@ def test_clean_run_verifies_and_rejects_nothing(clean):
 
 
 def _log_stats(path: Path) -> dict[str, Any]:
-    from bipform.orchestrator.mcaplog import read_log
+    from bipform.orchestrator.log.mcaplog import read_log
 
     res = read_log(path).result
     assert res is not None, f"{path}: no bipform.result record"
@@ -736,7 +736,7 @@ def link_policy_spec(tmp: Path, name: str, policy: str | None) -> Path:
 
 
 def test_inject_spec_text_and_errors():
-    from bipform.agents.runtime import InjectSpec
+    from bipform.agents.peer.runtime import InjectSpec
 
     spec = InjectSpec.parse(INJECT)
     assert spec is not None and spec.delay == 0.002 and spec.jitter == 0.003
@@ -754,7 +754,7 @@ def test_inject_spec_text_and_errors():
 
 
 def test_link_policy_in_the_scenario(tmp_path):
-    from bipform.agents.laws import AgentConfig, agent_configs
+    from bipform.agents.control.laws import AgentConfig, agent_configs
     from bipform.orchestrator.spec import SpecError, link_policy_of, load_scenario, loads_scenario
 
     sc = load_scenario(link_policy_spec(tmp_path, "hold", "hold-last"))
@@ -767,7 +767,7 @@ def test_link_policy_in_the_scenario(tmp_path):
     # configurations carry it; a configuration without it is unchanged
     from dataclasses import replace
 
-    from bipform.agents.design import design
+    from bipform.agents.control.design import design
 
     cfg = agent_configs(sc, design(sc))[2]
     assert "link_policy" not in cfg.to_json()
@@ -867,7 +867,7 @@ def test_hold_last_link_rides_out_a_stopped_sender(work, fmu_dir, clean):
     assert stats["agents"]["3"]["rejected"].get("stale", 0) >= 1  # eta_2(41), late
     # up to step 41 the clean run's numbers; eta_3(42) is computed from the held eta_2(40)
     assert_same_signals(clean.log, o.log, STOP_AT + 2)
-    from bipform.orchestrator.mcaplog import read_log
+    from bipform.orchestrator.log.mcaplog import read_log
 
     a = read_log(clean.log).series("/agent/3/eta", STOP_AT + 3)
     b = read_log(o.log).series("/agent/3/eta", STOP_AT + 3)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from bipform.agents.graph import GraphError, analyse, links_from_laplacian
-from bipform.agents.model import Link
+from bipform.agents.control.graph import GraphError, analyse, links_from_laplacian
+from bipform.agents.control.model import Link
 
 PAPER_LBAR = [
     [2, 0, 0, 1, 0, 0],

@@ -29,8 +29,9 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from bipform.agents.errors import ParticipantError  # noqa: E402
-from bipform.orchestrator.mcaplog import read_log  # noqa: E402
+from bipform.orchestrator.log.mcaplog import read_log  # noqa: E402
+
+from bipform.errors import ParticipantError  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from netns import BIPFORM, Lab, Orchestrated, make_certs, netns_unavailable  # noqa: E402
@@ -190,8 +191,8 @@ ROGUE = textwrap.dedent(
     from pathlib import Path
     import numpy as np
     import zenoh
-    from bipform.agents.runtime import make_zenoh_config
-    from bipform.agents.wire import Kind, Signer, secret_from_hex
+    from bipform.agents.peer.runtime import make_zenoh_config
+    from bipform.agents.peer.wire import Kind, Signer, secret_from_hex
 
     mode, endpoint, config, run, key_file, stop, report = sys.argv[1:8]
     out = {"opened": False, "received": 0, "sent": 0, "error": None}
@@ -381,12 +382,12 @@ def _text(procs) -> str:
 @pytest.mark.zenoh
 @pytest.mark.fmu
 def test_remote_plants_with_feedthrough_and_the_leader_equal_local(tmp_path):
-    from bipform.agents.generate import generate_scenario
+    from bipform.agents.control.generate import generate_scenario
+    from bipform.orchestrator.log.mcaplog import McapLogger
     from bipform.orchestrator.master import run
-    from bipform.orchestrator.mcaplog import McapLogger
     from bipform.orchestrator.spec import load_scenario, scenario_to_toml
     from bipform.orchestrator.transport import LocalTransport
-    from bipform.orchestrator.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
     gen = generate_scenario(4, 3, feedthrough=2, steps=60)
     spec = tmp_path / "gen.toml"
@@ -430,12 +431,12 @@ def test_remote_plants_with_feedthrough_and_the_leader_equal_local(tmp_path):
 
 
 def _one_remote(tmp_path, name="vehicle3", **kw):
-    from bipform.agents.design import design
-    from bipform.agents.laws import agent_configs
+    from bipform.agents.control.design import design
+    from bipform.agents.control.laws import agent_configs
     from bipform.orchestrator.master import build_plants
     from bipform.orchestrator.spec import load_scenario
     from bipform.orchestrator.transport import RunSetup
-    from bipform.orchestrator.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
     sc = load_scenario(SPECS / "paper_example.toml")
     procs: list = []
@@ -500,9 +501,9 @@ def test_plant_host_with_another_fmu_is_refused_naming_both_hashes(tmp_path):
 # -- loopback: router, user-password, ACL, config layering ------------------------------------
 @pytest.mark.zenoh
 def test_user_password_and_acl_on_a_router_block_a_forged_put(tmp_path, monkeypatch):
-    from bipform.agents.runtime import make_zenoh_config
-    from bipform.orchestrator.router import Router
-    from bipform.orchestrator.zenoh_transport import free_port
+    from bipform.agents.peer.runtime import make_zenoh_config
+    from bipform.orchestrator.transports.router import Router
+    from bipform.orchestrator.transports.zenoh_transport import free_port
 
     monkeypatch.chdir(tmp_path)  # the configs' relative credentials.txt
     (tmp_path / "credentials.txt").write_text("orchestrator:o-pw\nagent-1:a1-pw\n")
@@ -547,7 +548,7 @@ def test_user_password_and_acl_on_a_router_block_a_forged_put(tmp_path, monkeypa
 
 
 def test_shipped_acl_file_is_acl_agents_for_six_agents():
-    from bipform.orchestrator.router import acl_agents
+    from bipform.orchestrator.transports.router import acl_agents
 
     def plain(v):
         if isinstance(v, dict):
@@ -563,7 +564,7 @@ def test_shipped_acl_file_is_acl_agents_for_six_agents():
 
 
 def test_config_files_are_layered_in_order(tmp_path):
-    from bipform.agents.runtime import make_zenoh_config
+    from bipform.agents.peer.runtime import make_zenoh_config
 
     conf = make_zenoh_config(
         config_file=[ZCONF / "router_mtls.json5", ZCONF / "acl_agents.json5"],

@@ -18,9 +18,9 @@ import zlib
 import jsonschema
 import numpy as np
 import pytest
-from bipform.agents.design import design
-from bipform.agents.refsim import simulate
-from bipform.orchestrator.mcaplog import (
+from bipform.agents.control.design import design
+from bipform.agents.control.refsim import simulate
+from bipform.orchestrator.log.mcaplog import (
     LogError,
     McapLogger,
     decode_values,
@@ -28,14 +28,14 @@ from bipform.orchestrator.mcaplog import (
     expected_topics,
     read_log,
 )
-from bipform.orchestrator.mcapwrite import McapWriter
-from bipform.orchestrator.observers import FmuInfo, RunResult, StepRecord
-from bipform.orchestrator.testing import (
+from bipform.orchestrator.log.mcapwrite import McapWriter
+from bipform.orchestrator.log.testing import (
     records_from_trajectory,
     refsim_run_info,
     truncate_log,
     write_refsim_log,
 )
+from bipform.orchestrator.observers import FmuInfo, RunResult, StepRecord
 from mcap.reader import NonSeekingReader, SeekingReader, make_reader
 from mcap.records import Chunk, DataEnd, Footer, Message, MessageIndex, SummaryOffset
 from mcap.stream_reader import StreamReader, get_chunk_data_stream
@@ -162,8 +162,8 @@ def test_metadata_and_attachments(state_log, paper):
     sc = log.scenario()
     assert sc.name == paper.name and np.array_equal(sc.followers[3].A, paper.followers[3].A)
     assert log.versions["numpy"] == np.__version__
-    from bipform.agents import wire
-    from bipform.orchestrator import mcaplog
+    from bipform.agents.peer import wire
+    from bipform.orchestrator.log import mcaplog
 
     native = [n for n, on in (("wire", wire.NATIVE), ("log", mcaplog._FILL is not None)) if on]
     assert log.versions["bipform_native"] == (",".join(native) or "none")
@@ -291,11 +291,11 @@ def test_not_an_mcap_file(tmp_path):
 _CHILD = textwrap.dedent(
     """
     import sys, time
-    from bipform.agents.design import design
-    from bipform.agents.refsim import simulate
-    from bipform.orchestrator.mcaplog import McapLogger
+    from bipform.agents.control.design import design
+    from bipform.agents.control.refsim import simulate
+    from bipform.orchestrator.log.mcaplog import McapLogger
     from bipform.orchestrator.spec import load_scenario
-    from bipform.orchestrator.testing import records_from_trajectory, refsim_run_info
+    from bipform.orchestrator.log.testing import records_from_trajectory, refsim_run_info
 
     sc = load_scenario(sys.argv[1])
     d = design(sc)
@@ -358,7 +358,7 @@ def test_threaded_writer_failure_at_step_40(tmp_path, paper):
 
 
 def test_a_log_of_another_format_is_refused(tmp_path, paper):
-    from bipform.orchestrator.testing import rewrite_log
+    from bipform.orchestrator.log.testing import rewrite_log
 
     src = write_refsim_log(tmp_path / "a.mcap", paper, steps=3)
     run = dict(read_log(src).metadata["bipform.run"])
@@ -421,11 +421,11 @@ def test_writer_writes_the_bytes_of_the_mcap_package_writer(
     compression, message_index, native, monkeypatch
 ):
     """Byte for byte what the mcap package writes, with the compiled Message framing
-    (orchestrator/_logfast.c ``frame``) and without it."""
-    from bipform.orchestrator import mcapwrite
+    (orchestrator/log/_logfast.c ``frame``) and without it."""
+    from bipform.orchestrator.log import mcapwrite
 
     if native and mcapwrite._FRAME is None:
-        pytest.skip("orchestrator/_logfast.c is not built here (or BIPFORM_NATIVE_LOG=0)")
+        pytest.skip("orchestrator/log/_logfast.c is not built here (or BIPFORM_NATIVE_LOG=0)")
     if not native:
         monkeypatch.setattr(mcapwrite, "_FRAME", None)
     kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
@@ -651,7 +651,7 @@ def _reference_payload(k: int, t: float, values, norm=None, *, scalar: bool = Fa
     os.environ.get("BIPFORM_NATIVE_LOG") == "0", reason="compiled step payloads turned off"
 )
 def test_native_step_payloads_are_built():
-    """The install builds orchestrator/_logfast.c (setup.py): the runs and the tests use it."""
+    """The install builds orchestrator/log/_logfast.c (setup.py): the runs and the tests use it."""
     from bipform.orchestrator import mcaplog, mcapwrite
 
     assert mcaplog._FILL is not None and mcapwrite._FRAME is not None
@@ -666,10 +666,10 @@ def test_every_payload_is_the_json_the_format_defines(
 ):
     """Every payload, the compiled ``fill`` and the Python template path alike, is the JSON
     the format defines (json.dumps of the reference object), edge cases included."""
-    from bipform.orchestrator import mcaplog
+    from bipform.orchestrator.log import mcaplog
 
     if native and mcaplog._FILL is None:
-        pytest.skip("orchestrator/_logfast.c is not built here (or BIPFORM_NATIVE_LOG=0)")
+        pytest.skip("orchestrator/log/_logfast.c is not built here (or BIPFORM_NATIVE_LOG=0)")
     if not native:
         monkeypatch.setattr(mcaplog, "_FILL", None)
     monkeypatch.setattr(mcaplog, "_REPR_CACHE", repr_cache)  # 40: cleared at every step
@@ -754,11 +754,11 @@ def test_a_failing_writer_thread_is_reported_at_the_next_step(tmp_path, paper, m
 def test_native_framing_declines_what_the_python_path_judges():
     """frame() hands back None for what does not fit a Message record's fields; add_messages
     then takes the Python path, which raises as before."""
-    from bipform.orchestrator import mcapwrite
+    from bipform.orchestrator.log import mcapwrite
 
     frame = mcapwrite._FRAME
     if frame is None:
-        pytest.skip("orchestrator/_logfast.c is not built here (or BIPFORM_NATIVE_LOG=0)")
+        pytest.skip("orchestrator/log/_logfast.c is not built here (or BIPFORM_NATIVE_LOG=0)")
     records, starts = frame((1, 2), [b"ab", b""], 7, 10, 11, 100)
     assert starts == [100, 100 + 31 + 2]
     want = struct.pack("<BQHIQQ", 5, 22 + 2, 1, 7, 10, 11) + b"ab"

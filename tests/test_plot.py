@@ -8,8 +8,8 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from bipform.orchestrator.plot import plot_log, plot_main  # noqa: E402
-from bipform.orchestrator.testing import truncate_log  # noqa: E402
+from bipform.orchestrator.log.plot import plot_log, plot_main  # noqa: E402
+from bipform.orchestrator.log.testing import truncate_log  # noqa: E402
 
 DATA = Path(__file__).resolve().parent / "data"
 

@@ -21,8 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bipform.agents.errors import BipformError, ParticipantError
-from bipform.agents.identify import (
+from bipform.agents.control.identify import (
     IdentificationError,
     estimate_initial_state,
     fit_error,
@@ -30,8 +29,10 @@ from bipform.agents.identify import (
     markov_parameters,
     simulate_lti,
 )
-from bipform.agents.model import FmuRef, Follower, frozen_array
+from bipform.agents.control.model import FmuRef, Follower, frozen_array
 from scipy.linalg import expm
+
+from bipform.errors import BipformError, ParticipantError
 
 ROOT = Path(__file__).resolve().parent.parent
 THIRDPARTY = Path(__file__).resolve().parent / "thirdparty"
@@ -167,7 +168,7 @@ def _rezip(src: Path, dst: Path, *, drop: str | None = None, md=None) -> Path:
 @pytest.mark.fmu
 def test_identified_msd_matches_exact_zoh(tp):
     """The identified model's pulse response is the exact ZOH discretisation's (1e-6 rel.)."""
-    from bipform.orchestrator.thirdparty import identify_follower
+    from bipform.orchestrator.plants.thirdparty import identify_follower
     from scipy.signal import cont2discrete
 
     params = (("mass", 1.3), ("stiffness", 2.5), ("damping", 0.6))
@@ -191,7 +192,7 @@ def test_identified_msd_matches_exact_zoh(tp):
 
 @pytest.mark.fmu
 def test_identify_with_fresh_instances_when_state_unsupported(tp):
-    from bipform.orchestrator.thirdparty import identify_follower
+    from bipform.orchestrator.plants.thirdparty import identify_follower
 
     f = identify_follower(_follower(tp["nostate"]), TS)
     assert f.fit["restart"].startswith("a fresh instance per experiment")
@@ -205,7 +206,7 @@ def test_identify_with_fresh_instances_when_state_unsupported(tp):
 @pytest.mark.fmu
 def test_identify_detects_unreliable_state_restore(tp):
     """oddball's 'hidden' lag lives outside pythonfmu's saved state: restore is not trusted."""
-    from bipform.orchestrator.thirdparty import identify_follower
+    from bipform.orchestrator.plants.thirdparty import identify_follower
 
     f = identify_follower(_follower(tp["oddball"], inputs=("F",), outputs=("hidden",)), TS)
     assert "restoring the saved FMU state did not reproduce the free run" in f.fit["restart"]
@@ -215,7 +216,7 @@ def test_identify_detects_unreliable_state_restore(tp):
 
 @pytest.mark.fmu
 def test_identified_nonlinear_plant_and_fit_refusal(tp):
-    from bipform.orchestrator.thirdparty import identify_follower
+    from bipform.orchestrator.plants.thirdparty import identify_follower
 
     f = identify_follower(_follower(tp["duffing2d"]), TS)
     assert f.n == 4
@@ -231,7 +232,7 @@ def test_identified_nonlinear_plant_and_fit_refusal(tp):
 
 @pytest.mark.fmu
 def test_given_model_checked_against_fmu(tp):
-    from bipform.orchestrator.thirdparty import check_given_model
+    from bipform.orchestrator.plants.thirdparty import check_given_model
 
     A, B, C, D = _msd_zoh()
     ref = FmuRef(path=str(tp["msd2d"]), inputs=("Fx", "Fy"), outputs=("px", "py"), model="given")
@@ -264,7 +265,7 @@ def test_given_model_checked_against_fmu(tp):
 
 @pytest.mark.fmu
 def test_model_exchange_only_fmu_is_refused(tp, tmp_path):
-    from bipform.orchestrator.thirdparty import check_follower_fmu, inspect_main
+    from bipform.orchestrator.plants.thirdparty import check_follower_fmu, inspect_main
 
     def to_me(xml: str) -> str:
         start = xml.index("<CoSimulation")
@@ -284,7 +285,7 @@ def test_model_exchange_only_fmu_is_refused(tp, tmp_path):
 @pytest.mark.fmu
 def test_fmu_without_binary_for_this_platform_is_refused(tp, tmp_path):
     import fmpy
-    from bipform.orchestrator.thirdparty import check_follower_fmu, inspect_fmu
+    from bipform.orchestrator.plants.thirdparty import check_follower_fmu, inspect_fmu
 
     nob = _rezip(tp["msd2d"], tmp_path / "msd2d_nobin.fmu", drop="binaries/")
     with pytest.raises(BipformError) as exc:
@@ -302,7 +303,7 @@ def test_fmu_without_binary_for_this_platform_is_refused(tp, tmp_path):
 
 @pytest.mark.fmu
 def test_unmapped_and_wrongly_typed_variables_are_refused(tp):
-    from bipform.orchestrator.thirdparty import ThirdPartyFmuError, check_follower_fmu
+    from bipform.orchestrator.plants.thirdparty import ThirdPartyFmuError, check_follower_fmu
 
     with pytest.raises(
         ThirdPartyFmuError,
@@ -342,7 +343,7 @@ def test_unmapped_and_wrongly_typed_variables_are_refused(tp):
 
 @pytest.mark.fmu
 def test_output_independent_of_input_is_refused(tp):
-    from bipform.orchestrator.thirdparty import identify_follower
+    from bipform.orchestrator.plants.thirdparty import identify_follower
 
     with pytest.raises(IdentificationError) as exc:
         identify_follower(_follower(tp["oddball"], inputs=("F",), outputs=("y", "stuck")), TS)
@@ -356,7 +357,7 @@ def test_output_independent_of_input_is_refused(tp):
 
 @pytest.mark.fmu
 def test_identify_refuses_state_mapping(tp):
-    from bipform.orchestrator.thirdparty import identify_follower
+    from bipform.orchestrator.plants.thirdparty import identify_follower
 
     with pytest.raises(IdentificationError, match="fmu.states cannot be used with model = "):
         identify_follower(_follower(tp["msd2d"], states=("px", "vx", "py", "vy")), TS)
@@ -390,8 +391,8 @@ fmu = { path = "thirdparty/oddball.fmu", inputs = ["F"], outputs = ["y"], model 
 @pytest.mark.fmu
 def test_dostep_failure_names_fmu_step_and_log(tp):
     from bipform.orchestrator.master import run
+    from bipform.orchestrator.plants.thirdparty import identify_follower, resolve_scenario
     from bipform.orchestrator.spec import load_scenario
-    from bipform.orchestrator.thirdparty import identify_follower, resolve_scenario
 
     spec = tp["root"] / "odd_ok.toml"
     spec.write_text(ODD_SPEC.replace("PARAMS", ""))
@@ -431,7 +432,7 @@ def test_dostep_failure_names_fmu_step_and_log(tp):
 @pytest.mark.fmu
 def test_inspect_pythonfmu_fmu(tp, capsys):
     import fmpy
-    from bipform.orchestrator.thirdparty import inspect_fmu, inspect_main
+    from bipform.orchestrator.plants.thirdparty import inspect_fmu, inspect_main
 
     assert inspect_main([str(tp["msd2d"])]) == 0
     out = capsys.readouterr().out
@@ -470,7 +471,7 @@ def test_inspect_pythonfmu_fmu(tp, capsys):
 @pytest.mark.skipif(not HAS_CC, reason="needs a C compiler")
 def test_inspect_own_plant_fmu(tmp_path, capsys):
     from bipform.fmus.builder import build_plant_fmu
-    from bipform.orchestrator.thirdparty import check_follower_fmu, inspect_main
+    from bipform.orchestrator.plants.thirdparty import check_follower_fmu, inspect_main
 
     A = np.array([[0.9, 0.1], [0.0, 0.8]])
     path = build_plant_fmu(
@@ -503,7 +504,7 @@ def test_inspect_own_plant_fmu(tmp_path, capsys):
     assert rows["u[1]"][1:4] == ["input", "discrete", "Real"]
     assert rows["A[1,2]"][1:5] == ["parameter", "fixed", "Real", "0.1"]
     # bipform's own plant as a "third-party" follower: identified exactly
-    from bipform.orchestrator.thirdparty import identify_follower
+    from bipform.orchestrator.plants.thirdparty import identify_follower
 
     f = _follower(path, inputs=("u[1]",), outputs=("y[1]",))
     check_follower_fmu(f, TS)
@@ -531,12 +532,12 @@ class _Errors:
 @pytest.mark.skipif(not HAS_CC, reason="needs a C compiler")
 def test_mixed_formation_with_third_party_plants(tp):
     """specs/thirdparty_formation.toml: 2 pythonfmu plants (identified) + 4 own LTI plants."""
-    from bipform.agents.design import DesignError, design
+    from bipform.agents.control.design import DesignError, design
     from bipform.orchestrator.master import run
-    from bipform.orchestrator.spec import load_scenario
-    from bipform.orchestrator.thirdparty import (
+    from bipform.orchestrator.plants.thirdparty import (
         resolve_scenario,
     )
+    from bipform.orchestrator.spec import load_scenario
 
     sc = load_scenario(tp["spec"])
     with pytest.raises(DesignError, match="not identified yet"):
@@ -551,8 +552,8 @@ def test_mixed_formation_with_third_party_plants(tp):
     dsg = design(rs, "output")
     assert dsg.ok
 
-    from bipform.orchestrator.mcaplog import McapLogger, read_log
-    from bipform.orchestrator.verify import verify_log
+    from bipform.orchestrator.log.mcaplog import McapLogger, read_log
+    from bipform.orchestrator.log.verify import verify_log
 
     obs = [_Errors()]
     log = tp["root"] / "thirdparty_formation.mcap"
@@ -581,8 +582,8 @@ def test_mixed_formation_with_third_party_plants(tp):
 GUARDED_SCRIPT = """\
 import sys
 import numpy as np
-from bipform.orchestrator.plants import FmuPlant
-from bipform.orchestrator.thirdparty import pythonfmu_exit_guard
+from bipform.orchestrator.plants.fmu import FmuPlant
+from bipform.orchestrator.plants.thirdparty import pythonfmu_exit_guard
 pythonfmu_exit_guard()
 path = sys.argv[1]
 p = FmuPlant(path, "a", inputs=["Fx", "Fy"], outputs=["px", "py"], Ts=0.1,
@@ -613,7 +614,7 @@ def test_pythonfmu_exit_guard(tp):
     the static destructors); how often depends on the heap layout, so only the guarded
     process is asserted.
     """
-    from bipform.orchestrator import thirdparty
+    from bipform.orchestrator.plants import thirdparty
 
     out = subprocess.run(
         [sys.executable, "-c", GUARDED_SCRIPT, str(tp["msd2d"])],

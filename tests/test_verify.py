@@ -11,9 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bipform.orchestrator.mcaplog import read_log
-from bipform.orchestrator.observers import FmuInfo
-from bipform.orchestrator.testing import (
+from bipform.orchestrator.log.mcaplog import read_log
+from bipform.orchestrator.log.testing import (
     assert_log_ok,
     edit_design,
     load_report,
@@ -22,7 +21,8 @@ from bipform.orchestrator.testing import (
     truncate_log,
     write_refsim_log,
 )
-from bipform.orchestrator.verify import CHECK_NAMES, decay_rate, verify_log, verify_main
+from bipform.orchestrator.log.verify import CHECK_NAMES, decay_rate, verify_log, verify_main
+from bipform.orchestrator.observers import FmuInfo
 
 DATA = Path(__file__).resolve().parent / "data"
 STATE = DATA / "paper_example_state.mcap"
@@ -268,7 +268,7 @@ def test_tolerance_option(capsys):
 
 
 def test_generated_scenario_with_cycles_and_feedthrough(tmp_path):
-    from bipform.agents.generate import generate_scenario
+    from bipform.agents.control.generate import generate_scenario
 
     sc = generate_scenario(4, seed=1, feedthrough=1, law="output", leader="circle", steps=200)
     assert sc.text == ""  # built in memory: the logger embeds a TOML dump

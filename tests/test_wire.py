@@ -1,4 +1,4 @@
-"""Wire protocol v1 (bipform.agents.wire) and key expressions (bipform.agents.keys)."""
+"""Wire protocol v1 (bipform.agents.peer.wire) and key expressions (bipform.agents.peer.keys)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,9 @@ import struct
 
 import numpy as np
 import pytest
-from bipform.agents import wire
-from bipform.agents.errors import ProtocolError
-from bipform.agents.keys import RunKeys, validate_run_id
-from bipform.agents.wire import (
+from bipform.agents.peer import wire
+from bipform.agents.peer.keys import RunKeys, validate_run_id
+from bipform.agents.peer.wire import (
     FLAG_REPEAT,
     HEADER_SIZE,
     MAGIC,
@@ -27,6 +26,8 @@ from bipform.agents.wire import (
     run_tag,
     secret_from_hex,
 )
+
+from bipform.errors import ProtocolError
 
 SECRET = bytes(range(32))
 RUN = "run-1"
@@ -245,7 +246,7 @@ def step_path(request, monkeypatch) -> str:
     if request.param == "python":
         monkeypatch.setattr(wire, "_NATIVE", None)
     elif wire._NATIVE is None:
-        pytest.skip("agents/_wirefast.c is not built here (or BIPFORM_NATIVE_WIRE=0)")
+        pytest.skip("agents/peer/_wirefast.c is not built here (or BIPFORM_NATIVE_WIRE=0)")
     return request.param
 
 
@@ -253,12 +254,12 @@ def step_path(request, monkeypatch) -> str:
     os.environ.get("BIPFORM_NATIVE_WIRE") == "0", reason="compiled step path turned off"
 )
 def test_native_step_path_is_built() -> None:
-    """The install builds agents/_wirefast.c (setup.py): the runs and the tests use it."""
+    """The install builds agents/peer/_wirefast.c (setup.py): the runs and the tests use it."""
     assert wire.NATIVE and wire._NATIVE is not None
     assert Signer(SECRET, RUN).float_stream(Kind.ETA, 1, 1, 4)._seal is not None
 
 
-@pytest.mark.skipif(wire._NATIVE is None, reason="agents/_wirefast.c is not built here")
+@pytest.mark.skipif(wire._NATIVE is None, reason="agents/peer/_wirefast.c is not built here")
 def test_native_hmac_equals_hmac_sha256() -> None:
     """The C HMAC (key states computed once) is RFC 2104 HMAC-SHA256, keys longer than a
     block included."""
@@ -271,7 +272,7 @@ def test_native_hmac_equals_hmac_sha256() -> None:
             assert wire._NATIVE.hmac_sha256(key, msg) == want, (key_len, msg_len)
 
 
-@pytest.mark.skipif(wire._NATIVE is None, reason="agents/_wirefast.c is not built here")
+@pytest.mark.skipif(wire._NATIVE is None, reason="agents/peer/_wirefast.c is not built here")
 def test_native_sealer_hands_unusual_input_to_python() -> None:
     """Sealer.seal answers None (the Python path builds the message or raises) for what it
     does not take: other dtypes, strided arrays, the wrong count, k outside u64."""

@@ -20,21 +20,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bipform.agents.design import design
-from bipform.agents.errors import PeerError, ProtocolError, TransportTimeout
-from bipform.agents.keys import RunKeys
-from bipform.agents.laws import agent_configs
-from bipform.agents.wire import Kind, Signer
+from bipform.agents.control.design import design
+from bipform.agents.control.laws import agent_configs
+from bipform.agents.peer.keys import RunKeys
+from bipform.agents.peer.wire import Kind, Signer
 from bipform.orchestrator.transport import LocalTransport, RunSetup
+
+from bipform.errors import PeerError, ProtocolError, TransportTimeout
 
 zenoh = pytest.importorskip("zenoh")
 
-from bipform.orchestrator.zenoh_transport import ZenohTransport, free_port  # noqa: E402
+from bipform.orchestrator.transports.zenoh_transport import ZenohTransport, free_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SPECS = ROOT / "specs"
 SECRET = bytes(range(100, 132))
-PEER_MAIN = (sys.executable, "-m", "bipform.agents.peer_main")
+PEER_MAIN = (sys.executable, "-m", "bipform.agents.peer.main")
 
 
 # -- helpers ----------------------------------------------------------------------------------
@@ -120,7 +121,7 @@ def agent_env(secret: bytes | None = None) -> dict[str, str]:
 
 
 def peer_config(connect):
-    from bipform.agents.runtime import make_zenoh_config
+    from bipform.agents.peer.runtime import make_zenoh_config
 
     return make_zenoh_config(connect=connect, listen=["tcp/127.0.0.1:0"])
 
@@ -154,7 +155,7 @@ def test_paper_example_six_processes_bit_identical(spec):
 @pytest.mark.zenoh
 @pytest.mark.slow
 def test_generated_48_agents_packed_two_processes():
-    from bipform.agents.generate import generate_scenario
+    from bipform.agents.control.generate import generate_scenario
 
     scenario = generate_scenario(48, seed=5, feedthrough=4, law="output")
     dsg = design(scenario)
@@ -176,7 +177,7 @@ def test_generated_48_agents_packed_two_processes():
 @pytest.mark.zenoh
 def test_through_a_router_with_client_agents():
     """Distributed layout: a Zenoh router, the orchestrator and the agents as its clients."""
-    from bipform.agents.runtime import make_zenoh_config
+    from bipform.agents.peer.runtime import make_zenoh_config
 
     scenario, dsg = load("paper_example_output.toml")
     ref = reference(scenario, dsg, 50)
@@ -495,7 +496,7 @@ def test_agent_with_the_wrong_secret_is_refused(tmp_path):
 @pytest.mark.zenoh
 def test_controller_failure_in_a_peer_names_agent_and_step(monkeypatch):
     """Peers hosted in a thread of this process (same runtime, own session)."""
-    from bipform.agents import runtime
+    from bipform.agents.peer import runtime
 
     class Faulty(runtime.AgentController):
         def control(self, k, meas):
@@ -549,10 +550,10 @@ _ORCHESTRATOR = textwrap.dedent(
     signal.signal(signal.SIGINT, signal.default_int_handler)
     import numpy as np
     from bipform.orchestrator.spec import load_scenario
-    from bipform.agents.design import design
-    from bipform.agents.laws import agent_configs
+    from bipform.agents.control.design import design
+    from bipform.agents.control.laws import agent_configs
     from bipform.orchestrator.transport import RunSetup
-    from bipform.orchestrator.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
     s = load_scenario(sys.argv[1]); d = design(s)
     r = np.array(s.leader.r0); x = [np.array(f.x0) for f in s.followers]
     tr = ZenohTransport(agents_per_process=3)
@@ -788,7 +789,7 @@ def test_agent_usage_errors_exit_2(tmp_path):
 
 
 def test_parse_agent_ids():
-    from bipform.agents.peer_main import parse_agent_ids
+    from bipform.agents.peer.main import parse_agent_ids
 
     assert parse_agent_ids("3") == [3]
     assert parse_agent_ids("1,2,5-8") == [1, 2, 5, 6, 7, 8]
@@ -798,7 +799,7 @@ def test_parse_agent_ids():
 
 
 def test_default_listen_follows_connect():
-    from bipform.agents.runtime import default_listen, make_zenoh_config
+    from bipform.agents.peer.runtime import default_listen, make_zenoh_config
 
     assert default_listen(["tcp/127.0.0.1:7447"]) == ["tcp/127.0.0.1:0"]
     assert default_listen(["tcp/10.0.0.5:7447"]) == ["tcp/0.0.0.0:0"]

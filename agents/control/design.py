@@ -406,7 +406,7 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
         if f.needs_model:
             raise DesignError(
                 f"followers[{idx}] ({f.name}): the linear model of {f.fmu.path if f.fmu else '?'} "
-                "is not identified yet (identify it first: bipform.orchestrator.thirdparty)"
+                "is not identified yet (identify it first: bipform.orchestrator.plants.thirdparty)"
             )
         assumption = _assumption_checks(i, f, S_v, law)
         for c in assumption:

@@ -18,7 +18,7 @@ balanced: its controllability and observability Gramians over the data window ar
 
 The fit of a model is its normalised RMS prediction error on a separate validation sequence
 (:func:`fit_error`). The experiments themselves (pulses on an FMU) are run by
-:mod:`bipform.orchestrator.thirdparty`; nothing here imports fmpy.
+:mod:`bipform.orchestrator.plants.thirdparty`; nothing here imports fmpy.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import BipformError
+from ...errors import BipformError
 
 __all__ = [
     "IdentificationError",

@@ -1,6 +1,6 @@
 /* bipform wire protocol, version 1: the step path of one float stream in one C call.
  *
- * The same bytes and verdicts as the pure-Python path of agents/wire.py (FloatEncoder.encode,
+ * The same bytes and verdicts as the pure-Python path of agents/peer/wire.py (FloatEncoder.encode,
  * FloatStream.verify), which stays the reference: this module only answers the usual case and
  * returns None for anything else, and the caller then takes the Python path, so every
  * rejected message is judged and counted there.
@@ -16,7 +16,7 @@
  *
  * HMAC-SHA256 (RFC 2104) with the inner and outer SHA-256 states of the key computed once,
  * on OpenSSL's SHA-256 (the library behind Python's hashlib here). Little-endian hosts only:
- * agents/wire.py does not use this module elsewhere.
+ * agents/peer/wire.py does not use this module elsewhere.
  */
 #define PY_SSIZE_T_CLEAN
 #define OPENSSL_SUPPRESS_DEPRECATED
@@ -183,7 +183,7 @@ static PyMethodDef sealer_methods[] = {
 };
 
 static PyTypeObject SealerType = {
-    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "bipform.agents._wirefast.Sealer",
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "bipform.agents.peer._wirefast.Sealer",
     .tp_basicsize = sizeof(Stream),
     .tp_flags = Py_TPFLAGS_DEFAULT,
     .tp_doc = "Sealer(key, prefix, suffix, n): signs the float messages of one stream",
@@ -221,7 +221,7 @@ static PyMethodDef checker_methods[] = {
 };
 
 static PyTypeObject CheckerType = {
-    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "bipform.agents._wirefast.Checker",
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "bipform.agents.peer._wirefast.Checker",
     .tp_basicsize = sizeof(Stream),
     .tp_flags = Py_TPFLAGS_DEFAULT,
     .tp_doc = "Checker(key, prefix, suffix, n): checks the float messages of one stream",
@@ -268,7 +268,7 @@ static PyMethodDef module_methods[] = {
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "_wirefast",
-    .m_doc = "The step path of bipform's float streams in C (see agents/wire.py).",
+    .m_doc = "The step path of bipform's float streams in C (see agents/peer/wire.py).",
     .m_size = -1,
     .m_methods = module_methods,
 };

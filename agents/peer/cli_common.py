@@ -10,7 +10,7 @@ import sys
 import traceback
 from typing import Protocol
 
-from .errors import BipformError
+from ...errors import BipformError
 
 __all__ = ["add_session_args", "add_zenoh_config_args", "serve"]
 

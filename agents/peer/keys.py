@@ -25,7 +25,7 @@ key expression                         what travels                             
 
 Agent ids are the graph's node numbers: followers 1..N, the leader (orchestrator) 0.
 Participant numbers ``<p>`` of plants served by a plant host (``bipform plant-host``, see
-:mod:`bipform.orchestrator.plant_host`) are the same numbers: 0 the leader's FMU, i follower
+:mod:`bipform.orchestrator.plants.host`) are the same numbers: 0 the leader's FMU, i follower
 i's FMU. Participant *names* never appear in keys (third-party follower names may hold any
 character); the host learns the numbers of its participants from ``config/plants``.
 A run id is 1-64 characters from ``[A-Za-z0-9_.-]``, starting with a letter or digit, so it is

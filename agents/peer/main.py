@@ -4,7 +4,7 @@
     bipform agent --run RUN --agent 1,2,5-8      [-c zenoh.json5 ...] [--mode peer|client]
                                                  [--host-name NAME]
                                                  [--inject delay=MS,jitter=MS,...]
-    python -m bipform.agents.peer_main ...       (the same)
+    python -m bipform.agents.peer.main ...       (the same)
 
 The agent needs only the run id, an endpoint and the run's secret: it fetches its
 configuration from the orchestrator. The secret is hex, from ``--key-file F`` or the
@@ -14,7 +14,7 @@ port on loopback when every ``--connect`` endpoint is loopback (all interfaces o
 
 ``--inject SPEC`` (default ``$BIPFORM_INJECT``) is fault injection for tests and robustness
 demonstrations: this process's outgoing messages are delayed, reordered and duplicated
-(:class:`~bipform.agents.runtime.InjectSpec`); off by default.
+(:class:`~bipform.agents.peer.runtime.InjectSpec`); off by default.
 
 Exit status: 0 the run ended normally, 1 runtime error (``error: ...`` on stderr), 2 usage,
 128 + signal when stopped by SIGINT / SIGTERM.
@@ -28,8 +28,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from ...errors import BipformError
 from .cli_common import add_session_args, serve
-from .errors import BipformError
 from .keys import validate_run_id
 from .wire import secret_from_hex
 
@@ -198,4 +198,4 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
 
 
 if __name__ == "__main__":
-    sys.exit(agent_main(prog="python -m bipform.agents.peer_main"))
+    sys.exit(agent_main(prog="python -m bipform.agents.peer.main"))

@@ -1,7 +1,8 @@
 """The controller peer runtime: one process, one Zenoh session, one or more hosted agents.
 
-Each hosted agent keeps its own keys, configuration, :class:`~bipform.agents.laws.AgentController`
-and :class:`~bipform.agents.wire.Verifier`; the process shares one session and one worker
+Each hosted agent keeps its own keys, configuration,
+:class:`~bipform.agents.control.laws.AgentController` and
+:class:`~bipform.agents.peer.wire.Verifier`; the process shares one session and one worker
 thread (the thread calling :meth:`PeerProcess.run`). Until the run starts, Zenoh callbacks
 only push ``(tag, slot, bytes)`` onto a queue and every computation and every put happens
 in the worker. Once it has started (and unless fault injection or a link timeout needs the
@@ -70,9 +71,9 @@ from typing import Any, NoReturn
 import numpy as np
 import zenoh
 
-from .errors import BipformError, PeerError, ProtocolError
+from ...errors import BipformError, PeerError, ProtocolError
+from ..control.laws import AgentConfig, AgentController
 from .keys import RunKeys
-from .laws import AgentConfig, AgentController
 from .wire import (
     FLAG_REPEAT,
     VERSION,
@@ -511,7 +512,7 @@ class _Hosted:
     pub_u: Any
     neighbours: tuple[int, ...]
     join_need: frozenset[int]
-    # the step path's checkers and encoders (agents/wire.py FloatStream / FloatEncoder)
+    # the step path's checkers and encoders (agents/peer/wire.py FloatStream / FloatEncoder)
     eta_in: dict[int, FloatStream]
     meas_in: FloatStream
     u_out: FloatEncoder

@@ -24,7 +24,7 @@ offset  size   type    field
 shared secret (>= 16 bytes; handed to agents as hex in ``BIPFORM_SECRET`` or a key file).
 Only the first 5 bytes (magic, version) are fixed across protocol versions.
 
-Kinds (key expressions: :mod:`bipform.agents.keys`)
+Kinds (key expressions: :mod:`bipform.agents.peer.keys`)
 
 ==  ========  ============================  ==============  =======  ===========================
 #   name      key                           sender/subject  payload  k
@@ -42,9 +42,9 @@ Kinds (key expressions: :mod:`bipform.agents.keys`)
 
 Plant hosting (kinds 10-19; additions to version 1 that change nothing above: an agent never
 subscribes to their keys, and an older receiver drops them as ``wrong_kind``). A plant host
-(``bipform plant-host``, :mod:`bipform.orchestrator.plant_host`) serves FMUs of participants
+(``bipform plant-host``, :mod:`bipform.orchestrator.plants.host`) serves FMUs of participants
 p (0 = the leader, i = follower i) to the orchestrator's
-:class:`~bipform.orchestrator.plant_host.RemotePlant`:
+:class:`~bipform.orchestrator.plants.host.RemotePlant`:
 
 ==  ============  ==========================  =======  =======  ===============================
 #   name          key                         snd/sub  payload  k
@@ -79,7 +79,7 @@ JSON payloads of plant hosting:
   "pid", "protocol": 1}``
 - PLANT_CONFIG ``{"plants": {name: {"index": p, "inputs", "outputs", "states", "sizes",
   "Ts", "start_values", "has_feedthrough"}}, "run", "protocol": 1, "timeout": s}``: what
-  :class:`~bipform.orchestrator.plants.FmuPlant` needs; an unknown participant or an FMU whose
+  :class:`~bipform.orchestrator.plants.fmu.FmuPlant` needs; an unknown participant or an FMU whose
   SHA-256 differs from the orchestrator's is refused with a Zenoh error reply naming both.
 - PLANT_INIT ``{"step": 0}`` -> PLANT_INFO ``{"participant", "host", "pid", "sha256", "fmi"}``
   once the FMU is instantiated and initialised; PLANT_END ``{"reason": text, "step": k}``
@@ -150,7 +150,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .errors import ProtocolError
+from ...errors import ProtocolError
 
 __all__ = [
     "MAGIC",
@@ -241,7 +241,7 @@ _LITTLE = sys.byteorder == "little"  # ndarray.tobytes() is then already "<f8"
 
 
 def _native_wire() -> Any:
-    """The compiled step path (agents/_wirefast.c), or None: not built, turned off with
+    """The compiled step path (agents/peer/_wirefast.c), or None: not built, turned off with
     ``BIPFORM_NATIVE_WIRE=0``, or a big-endian host. It gives the same bytes and verdicts as
     the Python path of FloatEncoder / FloatStream, which it hands every unusual case."""
     if os.environ.get("BIPFORM_NATIVE_WIRE", "1") == "0" or not _LITTLE:

@@ -1,6 +1,6 @@
 /* bipform MCAP logger: the JSON payloads of one step from the step template, in one C call.
  *
- * The same bytes as McapLogger._templated_payloads (orchestrator/mcaplog.py), which stays the
+ * The same bytes as McapLogger._templated_payloads (orchestrator/log/mcaplog.py), which stays the
  * reference and takes every step this module declines:
  *
  *   fill(pieces, slots, sizes, head, vectors, extra) -> list[bytes] | None
@@ -21,7 +21,7 @@
  *   frame(channel_ids, payloads, sequence, log_time, publish_time, offset)
  *       -> (records: bytes, starts: list[int]) | None
  *
- * The MCAP Message records of McapWriter.add_messages (orchestrator/mcapwrite.py): per
+ * The MCAP Message records of McapWriter.add_messages (orchestrator/log/mcapwrite.py): per
  * (channel id, payload) opcode 0x05, record length u64, channel id u16, sequence u32,
  * log time u64, publish time u64, payload (all little endian), concatenated; starts[i] is
  * offset plus the bytes before record i. None when an argument is out of its field's range
@@ -320,7 +320,7 @@ static PyMethodDef module_methods[] = {
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "_logfast",
-    .m_doc = "The MCAP logger's step payloads in C (see orchestrator/mcaplog.py).",
+    .m_doc = "The MCAP logger's step payloads in C (see orchestrator/log/mcaplog.py).",
     .m_size = -1,
     .m_methods = module_methods,
 };

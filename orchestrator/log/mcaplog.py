@@ -58,7 +58,7 @@ process killed with SIGKILL therefore leaves a file whose complete chunks hold w
 
 Cost
 ----
-The file is written by :class:`~bipform.orchestrator.mcapwrite.McapWriter`, one batch of
+The file is written by :class:`~bipform.orchestrator.log.mcapwrite.McapWriter`, one batch of
 messages per step. A step's payloads come from one template prepared at ``start``, filled
 by a single ``%`` with the ``repr`` of the step's values (the text of a value seen in a
 recent step is reused), so the text is exactly what ``json.dumps`` writes and the number
@@ -90,10 +90,10 @@ from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from ..agents.errors import BipformError
-from ..agents.model import Scenario
+from ...agents.control.model import Scenario
+from ...errors import BipformError
+from ..observers import RunInfo, RunResult, StepRecord
 from .mcapwrite import COMPRESSIONS, NATIVE_LOG, McapWriter, SealedChunk
-from .observers import RunInfo, RunResult, StepRecord
 
 __all__ = [
     "LOG_FORMAT",
@@ -285,7 +285,7 @@ def _versions(extra: Mapping[str, str]) -> dict[str, str]:
     out["python"] = platform.python_version()
     out["platform"] = platform.platform()
     # the orchestrator's compiled paths (same bytes either way; they matter for speed)
-    from ..agents import wire
+    from ...agents.peer import wire
 
     native = [name for name, on in (("wire", wire.NATIVE), ("log", _FILL is not None)) if on]
     out["bipform_native"] = ",".join(native) or "none"
@@ -295,7 +295,7 @@ def _versions(extra: Mapping[str, str]) -> dict[str, str]:
 
 def _spec_text(sc: Scenario) -> str:
     """The scenario's TOML (a fresh dump for scenarios built in memory), or "" if impossible."""
-    from .spec import scenario_text
+    from ..spec import scenario_text
 
     try:
         return scenario_text(sc)
@@ -492,7 +492,7 @@ class McapLogger:
                 )
             w.add_metadata("bipform.fmus", fmus)
         if any(f.fmu is not None for f in sc.followers):
-            from .thirdparty import identification_metadata
+            from ..plants.thirdparty import identification_metadata
 
             w.add_metadata("bipform.identified", identification_metadata(sc))
 
@@ -943,7 +943,7 @@ class LogData:
 
     def scenario(self) -> Scenario:
         """The embedded scenario, parsed (raises SpecError / LogError)."""
-        from .spec import loads_scenario
+        from ..spec import loads_scenario
 
         text = self.spec_text
         if text is None:
@@ -951,7 +951,7 @@ class LogData:
         sc = loads_scenario(text, source=f"{self.path.name}:{self.spec_name}")
         ident = self.metadata.get("bipform.identified")
         if ident:
-            from .thirdparty import apply_identification
+            from ..plants.thirdparty import apply_identification
 
             sc = apply_identification(sc, dict(ident))
         return sc

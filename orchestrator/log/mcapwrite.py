@@ -63,7 +63,7 @@ _MESSAGE_FIXED = 2 + 4 + 8 + 8
 
 
 def _native_log() -> Any:
-    """The compiled log helpers (orchestrator/_logfast.c: ``frame`` for this writer, ``fill``
+    """The compiled log helpers (orchestrator/log/_logfast.c: ``frame`` for this writer, ``fill``
     for McapLogger's step payloads), or None: not built, or turned off with
     ``BIPFORM_NATIVE_LOG=0``. They give the same bytes as the Python paths."""
     if os.environ.get("BIPFORM_NATIVE_LOG", "1") == "0":

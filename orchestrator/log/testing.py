@@ -2,7 +2,7 @@
 
 Test a recorded log in a few lines::
 
-    from bipform.orchestrator.testing import assert_log_ok, log_report_fixture
+    from bipform.orchestrator.log.testing import assert_log_ok, log_report_fixture
 
     report = log_report_fixture("runs/paper_example.mcap")   # a pytest fixture
 
@@ -13,7 +13,7 @@ Test a recorded log in a few lines::
         assert report["formation"].passed, report["formation"].detail
 
 Logs without a co-simulation (fast, for unit tests): :func:`write_refsim_log` drives
-:class:`~bipform.orchestrator.mcaplog.McapLogger` with the records of the numpy reference
+:class:`~bipform.orchestrator.log.mcaplog.McapLogger` with the records of the numpy reference
 simulation (:func:`records_from_trajectory`). :func:`rewrite_log` copies a log record by
 record with edits (change a value, drop a message, edit metadata) to build negative tests.
 """
@@ -30,12 +30,12 @@ import numpy as np
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from ..agents.design import Design
-from ..agents.design import design as make_design
-from ..agents.model import Law, Scenario
-from ..agents.refsim import Trajectory, simulate
+from ...agents.control.design import Design
+from ...agents.control.design import design as make_design
+from ...agents.control.model import Law, Scenario
+from ...agents.control.refsim import Trajectory, simulate
+from ..observers import FmuInfo, RunInfo, RunResult, StepRecord
 from .mcaplog import McapLogger, _decode_record, scan_records
-from .observers import FmuInfo, RunInfo, RunResult, StepRecord
 
 __all__ = [
     "records_from_trajectory",
@@ -273,7 +273,7 @@ def edit_design(mutate: Callable[[dict[str, Any]], None]) -> MetadataEdit:
 
 
 def load_report(path: str | os.PathLike[str], **verify_options: Any):
-    """:func:`~bipform.orchestrator.verify.verify_log` of ``path`` (a :class:`Report`)."""
+    """:func:`~bipform.orchestrator.log.verify.verify_log` of ``path`` (a :class:`Report`)."""
     from .verify import verify_log
 
     return verify_log(path, **verify_options)

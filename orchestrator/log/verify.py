@@ -1,6 +1,6 @@
 """``bipform verify RUN.mcap``: check a recorded run against what the paper proves.
 
-Only the log is read (:func:`~bipform.orchestrator.mcaplog.read_log`): the recorded signals,
+Only the log is read (:func:`~bipform.orchestrator.log.mcaplog.read_log`): the recorded signals,
 the design in its metadata and the scenario embedded as an attachment. Each check has a name,
 pass/fail, the measured figure and a detail line:
 
@@ -54,10 +54,10 @@ from typing import Any
 
 import numpy as np
 
-from ..agents.design import AgentGains, Design
-from ..agents.design import design as make_design
-from ..agents.graph import SignedGraph
-from ..agents.refsim import simulate
+from ...agents.control.design import AgentGains, Design
+from ...agents.control.design import design as make_design
+from ...agents.control.graph import SignedGraph
+from ...agents.control.refsim import simulate
 from .mcaplog import LogData, LogError, expected_topics, read_log
 
 __all__ = [

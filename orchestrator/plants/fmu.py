@@ -9,7 +9,7 @@ The master knows one small interface (:class:`Plant`); its call order per lock s
 the direct feedthrough D u(k). Value references are resolved once; each step costs one batched set
 (inputs), one batched get (outputs and states) and one doStep, through fmpy's raw ctypes
 functions with preallocated buffers (the status is checked here and turned into a
-:class:`~bipform.agents.errors.ParticipantError` naming the participant, the call, the step
+:class:`~bipform.errors.ParticipantError` naming the participant, the call, the step
 and the FMU's own log).
 
 :class:`PlantBatch` steps the plants of a run phase by phase (get, set, doStep) the way the
@@ -36,7 +36,7 @@ from typing import Any, NoReturn, Protocol, cast
 
 import numpy as np
 
-from ..agents.errors import ParticipantError
+from ...errors import ParticipantError
 
 __all__ = ["Plant", "FmuPlant", "PlantBatch", "fmu_variables"]
 
@@ -466,7 +466,7 @@ def _batch_library() -> ctypes.CDLL | None:
     """The compiled batched stepper, or None ($BIPFORM_NATIVE_BATCH=0, or it cannot be built)."""
     if os.environ.get("BIPFORM_NATIVE_BATCH", "") == "0":
         return None
-    from ..fmus.builder import FmuBuildError, build_batch_library
+    from ...fmus.builder import FmuBuildError, build_batch_library
 
     try:
         path = build_batch_library()
@@ -517,7 +517,7 @@ class PlantBatch:
     :meth:`do_step`. Each phase calls the plants in list order and makes, for every plant,
     the calls its own methods make; consecutive FmuPlants go through the batched stepper in
     one call, which stops at the first failing FMU. That plant then raises the
-    :class:`~bipform.agents.errors.ParticipantError` it raises on its own (participant, call,
+    :class:`~bipform.errors.ParticipantError` it raises on its own (participant, call,
     step, the FMU's log) and the plants after it are not called. Any other plant, and an
     FmuPlant subclass that overrides the hot loop, is called through its own methods.
 

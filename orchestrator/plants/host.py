@@ -1,14 +1,15 @@
 """Plants on other hosts: FMUs served over Zenoh, stepped by the lock-step master.
 
 The role libcosim's proxy-fmu plays, over Zenoh and the run's authenticated wire protocol
-(kinds 10-19 of :mod:`bipform.agents.wire`, keys ``fmu/<p>/...`` of :mod:`bipform.agents.keys`):
+(kinds 10-19 of :mod:`bipform.agents.peer.wire`, keys ``fmu/<p>/...`` of
+:mod:`bipform.agents.peer.keys`):
 
 - :class:`RemotePlant` (orchestrator side) implements the master's
-  :class:`~bipform.orchestrator.plants.Plant` interface; its calls travel through the
-  orchestrator's :class:`~bipform.orchestrator.zenoh_transport.ZenohTransport` session
+  :class:`~bipform.orchestrator.plants.fmu.Plant` interface; its calls travel through the
+  orchestrator's :class:`~bipform.orchestrator.transports.zenoh_transport.ZenohTransport` session
   (``ZenohTransport.plant_factory`` makes them for the participants placed on plant hosts).
 - :class:`PlantHost` (``bipform plant-host``) serves one or more FMUs of a run. It steps each
-  with :class:`~bipform.orchestrator.plants.FmuPlant`, the class the master uses for local
+  with :class:`~bipform.orchestrator.plants.fmu.FmuPlant`, the class the master uses for local
   plants, so a remote plant's numbers are bit-identical to a local one's.
 
 Call order (as for every Plant) and what travels::
@@ -22,7 +23,7 @@ Call order (as for every Plant) and what travels::
 
 so a plant without feedthrough costs one round trip per step, one with feedthrough two. A
 failure on the host comes back as PLANT_ERROR carrying the FMU's own message; the
-orchestrator raises :class:`~bipform.agents.errors.ParticipantError` naming the host, the
+orchestrator raises :class:`~bipform.errors.ParticipantError` naming the host, the
 participant and the step. A host that stops answering (link down) is named the same way
 after the run's step timeout.
 
@@ -58,10 +59,10 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from ..agents.cli_common import add_session_args, serve
-from ..agents.errors import BipformError, ParticipantError, PeerError, ProtocolError
-from ..agents.keys import RunKeys, validate_run_id
-from ..agents.wire import VERSION, Kind, Signer, Verifier, check_version
+from ...agents.peer.cli_common import add_session_args, serve
+from ...agents.peer.keys import RunKeys, validate_run_id
+from ...agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version
+from ...errors import BipformError, ParticipantError, PeerError, ProtocolError
 
 if TYPE_CHECKING:
     import zenoh
@@ -115,7 +116,7 @@ class RemotePlant:
     host : the host it is placed on (a label for messages and printed commands; the host's
         own ``--host-name`` replaces it once it joins).
     inputs, outputs, states, Ts, sizes, start_values, has_feedthrough : as for
-        :class:`~bipform.orchestrator.plants.FmuPlant` (sent to the host, which builds one).
+        :class:`~bipform.orchestrator.plants.fmu.FmuPlant` (sent to the host, which builds one).
     """
 
     def __init__(
@@ -133,7 +134,7 @@ class RemotePlant:
         has_feedthrough: bool = True,
         host: str | None = None,
     ) -> None:
-        from ..fmus.builder import fmu_sha256
+        from ...fmus.builder import fmu_sha256
 
         self.path = Path(path)
         self.name = name
@@ -265,7 +266,7 @@ class PlantHost:
     run_id : the run to join.
     fmus : ``[(participant name, FMU path), ...]``.
     secret : the run's shared secret (>= 16 bytes).
-    config : the Zenoh config (see :func:`bipform.agents.runtime.make_zenoh_config`).
+    config : the Zenoh config (see :func:`bipform.agents.peer.runtime.make_zenoh_config`).
     join_timeout : seconds to wait for the orchestrator and the configuration.
     host_name : how the orchestrator's messages name this host (default: the host name).
     log : where progress lines go (default: stderr).
@@ -282,7 +283,7 @@ class PlantHost:
         host_name: str | None = None,
         log: Callable[[str], None] | None = None,
     ) -> None:
-        from ..fmus.builder import fmu_sha256
+        from ...fmus.builder import fmu_sha256
 
         self.keys = RunKeys(run_id)
         if not fmus:
@@ -349,7 +350,7 @@ class PlantHost:
                 pass
         self._keep.clear()
         if self._session is not None:
-            from ..agents.runtime import close_session
+            from ...agents.peer.runtime import close_session
 
             session, self._session = self._session, None
             close_session(session)
@@ -366,7 +367,7 @@ class PlantHost:
     def _join(self) -> None:
         import zenoh
 
-        from ..agents.runtime import queue_callback, token_callback
+        from ...agents.peer.runtime import queue_callback, token_callback
 
         s = self._session
         keys = self.keys
@@ -600,7 +601,7 @@ class PlantHost:
             )
 
     def _instantiate(self, srv: _Served) -> dict[str, Any]:
-        from .plants import FmuPlant
+        from .fmu import FmuPlant
 
         if srv.plant is not None:
             srv.plant.terminate()
@@ -695,7 +696,7 @@ def build_parser(prog: str = "bipform plant-host") -> argparse.ArgumentParser:
 
 def plant_host_main(argv: Sequence[str] | None = None, *, prog: str = "bipform plant-host") -> int:
     """Parse ``argv`` and serve the FMUs until the run ends; return the exit status."""
-    from ..agents.peer_main import load_secret
+    from ...agents.peer.main import load_secret
 
     parser = build_parser(prog)
     try:
@@ -723,7 +724,7 @@ def plant_host_main(argv: Sequence[str] | None = None, *, prog: str = "bipform p
         print(f"error: {exc}", file=sys.stderr)
         return 1
 
-    from ..agents.runtime import default_listen, make_zenoh_config
+    from ...agents.peer.runtime import default_listen, make_zenoh_config
 
     try:
         listen = args.listen
@@ -753,4 +754,4 @@ def plant_host_main(argv: Sequence[str] | None = None, *, prog: str = "bipform p
 
 
 if __name__ == "__main__":
-    sys.exit(plant_host_main(prog="python -m bipform.orchestrator.plant_host"))
+    sys.exit(plant_host_main(prog="python -m bipform.orchestrator.plants.host"))

@@ -8,17 +8,17 @@ variables are mapped to u and y, and its linear model at Ts is either given in t
    Model Exchange only, no binary for this platform, a mapped name that does not exist, a
    variable of the wrong causality or type (an Integer or Boolean mapped as u), an array.
 2. :func:`identify_follower` runs experiments on the FMU through the lock-step wrapper
-   (:class:`~bipform.orchestrator.plants.FmuPlant`, same step semantics as the run: u held
+   (:class:`~bipform.orchestrator.plants.fmu.FmuPlant`, same step semantics as the run: u held
    over [k Ts, (k+1) Ts), y sampled at k Ts after setting u(k)): a free run at the operating
    point ``u_op``, then for each input j the pulses u(0) = u_op +- a_j e_j (central
    differences: even-order nonlinearity cancels), then a random validation sequence. Every
    experiment starts from the FMU's state at t = 0: saved once and restored
    (getFMUstate / setFMUstate) when the FMU supports it -- checked by repeating the free run --
    otherwise a fresh instance per experiment. The Markov parameters go to ERA
-   (:mod:`bipform.agents.identify`); the model is refused when its validation fit is worse
+   (:mod:`bipform.agents.control.identify`); the model is refused when its validation fit is worse
    than ``fmu.max_fit_error`` or an output does not respond to the inputs.
 3. :func:`resolve_scenario` does this for every follower that needs it and returns the
-   scenario ready for :func:`~bipform.agents.design.design`.
+   scenario ready for :func:`~bipform.agents.control.design.design`.
 
 :func:`inspect_fmu` / :func:`inspect_main` are ``bipform fmus inspect FMU``.
 
@@ -50,18 +50,18 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..agents.errors import BipformError, ParticipantError
-from ..agents.identify import (
+from ...agents.control.identify import (
     IdentificationError,
     estimate_initial_state,
     fit_errors,
     identify_from_pulses,
     simulate_lti,
 )
-from ..agents.model import Follower, Scenario, frozen_array
+from ...agents.control.model import Follower, Scenario, frozen_array
+from ...errors import BipformError, ParticipantError
 
 if TYPE_CHECKING:
-    from .plants import FmuPlant
+    from .fmu import FmuPlant
 
 __all__ = [
     "IdentificationError",
@@ -539,7 +539,7 @@ class _Rig:
         self.experiments = 0
 
     def _new_plant(self) -> FmuPlant:
-        from .plants import FmuPlant
+        from .fmu import FmuPlant
 
         ref = self.f.fmu
         assert ref is not None
@@ -665,7 +665,7 @@ def _run_all(rig: _Rig, K: int, u_op: np.ndarray, a: np.ndarray, U_val: np.ndarr
 
 
 def _report_base(follower: Follower, Ts: float, ins: FmuInspection) -> dict[str, Any]:
-    from ..fmus.builder import fmu_sha256
+    from ...fmus.builder import fmu_sha256
 
     ref = follower.fmu
     assert ref is not None
@@ -688,7 +688,7 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
     See the module docstring for the experiments. Raises :class:`ThirdPartyFmuError` (the FMU
     cannot be used), :class:`IdentificationError` (an output does not respond to the inputs,
     or the validation fit exceeds ``fmu.max_fit_error``) and
-    :class:`~bipform.agents.errors.ParticipantError` (the FMU failed during an experiment:
+    :class:`~bipform.errors.ParticipantError` (the FMU failed during an experiment:
     names the experiment, the step and the FMU's log).
 
     ``fit`` (the identification report) holds: order and how it was chosen, the Hankel
@@ -874,7 +874,7 @@ def resolve_scenario(scenario: Scenario, *, seed: int = 0) -> Scenario:
     Followers without an FMU are kept as they are; ``model = "identify"`` followers get their
     identified model (:func:`identify_follower`); ``model = "given"`` followers keep their
     model and get a fit report (:func:`check_given_model`). Returns a new scenario (text and
-    source unchanged), ready for :func:`~bipform.agents.design.design`.
+    source unchanged), ready for :func:`~bipform.agents.control.design.design`.
     """
     Ts = scenario.run.Ts
     out = []

@@ -29,8 +29,8 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from ..agents.cli_common import add_zenoh_config_args
-from ..agents.errors import BipformError
+from ...agents.peer.cli_common import add_zenoh_config_args
+from ...errors import BipformError
 
 __all__ = ["Router", "acl_agents", "router_main", "build_parser"]
 
@@ -160,7 +160,7 @@ def acl_agents(agents: Sequence[int]) -> dict[str, Any]:
 class Router:
     """A running Zenoh router session (context manager).
 
-    Parameters (keyword only) as :func:`bipform.agents.runtime.make_zenoh_config`; the mode is
+    Parameters (keyword only) as :func:`bipform.agents.peer.runtime.make_zenoh_config`; the mode is
     always ``router``.
     """
 
@@ -174,7 +174,7 @@ class Router:
     ) -> None:
         import zenoh
 
-        from ..agents.runtime import make_zenoh_config
+        from ...agents.peer.runtime import make_zenoh_config
 
         conf = make_zenoh_config(
             mode="router",
@@ -301,4 +301,4 @@ def router_main(argv: Sequence[str] | None = None, *, prog: str = "bipform route
 
 
 if __name__ == "__main__":
-    sys.exit(router_main(prog="python -m bipform.orchestrator.router"))
+    sys.exit(router_main(prog="python -m bipform.orchestrator.transports.router"))

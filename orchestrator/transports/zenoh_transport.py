@@ -1,9 +1,9 @@
 """The Zenoh controller transport: every controller a separate Zenoh peer, lock-step barrier.
 
 :class:`ZenohTransport` implements :class:`~bipform.orchestrator.transport.ControllerTransport`
-on top of the wire protocol of :mod:`bipform.agents.wire` and the key expressions of
-:mod:`bipform.agents.keys`. The agents run :class:`bipform.agents.runtime.PeerProcess`
-(``bipform agent`` / ``python -m bipform.agents.peer_main``).
+on top of the wire protocol of :mod:`bipform.agents.peer.wire` and the key expressions of
+:mod:`bipform.agents.peer.keys`. The agents run :class:`bipform.agents.peer.runtime.PeerProcess`
+(``bipform agent`` / ``python -m bipform.agents.peer.main``).
 
 Sequence
 --------
@@ -18,14 +18,14 @@ start(setup)
        (``agent/0/eta``), of ``plant/<i>/meas`` and of ``control`` (congestion control BLOCK);
        serve the queryable ``config/agent/*``; declare ``alive/orchestrator``.
     2. spawn the agent processes (``agents="spawn"``: ``sys.executable -m
-       bipform.agents.peer_main --run R --agent I,J --connect EP``, secret in
+       bipform.agents.peer.main --run R --agent I,J --connect EP``, secret in
        ``BIPFORM_SECRET``) or hand the ``bipform agent ...`` commands to ``on_command``
        (``agents="external"``; the secret goes to a 0600 key file).
     3. until every agent is READY and its liveliness token is seen (bounded by
        ``join_timeout``): put a CONTROL probe every 50 ms, answer configuration queries
        (signed JOIN -> signed CONFIG; another protocol version raises ProtocolError),
        watch for dead children and ERROR messages. Then put CONTROL start.
-remote plants (:class:`~bipform.orchestrator.plant_host.RemotePlant`, made by
+remote plants (:class:`~bipform.orchestrator.plants.host.RemotePlant`, made by
 :meth:`ZenohTransport.plant_factory` for the participants in ``plants``)
     their setup() waits (bounded by ``join_timeout``) for a plant host to ask
     ``config/plants`` (signed PLANT_JOIN, answered with PLANT_CONFIG when its FMUs have the
@@ -52,7 +52,7 @@ link policies (``link_policy``, from the scenario's ``graph.on_timeout`` / ``lin
     aborts the run.
 fault injection (``inject`` for this process's r, MEAS and CONTROL puts; ``agent_inject``
     handed to spawned agents as ``$BIPFORM_INJECT`` and to printed commands as ``--inject``)
-    see :class:`~bipform.agents.runtime.InjectSpec`; off by default.
+    see :class:`~bipform.agents.peer.runtime.InjectSpec`; off by default.
 close()
     a last stats round, CONTROL stop (abort after an error), wait ``grace`` seconds for the
     children, then terminate, then kill; close the session. Idempotent; children are also
@@ -83,16 +83,9 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from ..agents.errors import (
-    BipformError,
-    ParticipantError,
-    PeerError,
-    ProtocolError,
-    TransportTimeout,
-)
-from ..agents.keys import RunKeys
-from ..agents.laws import AgentConfig
-from ..agents.runtime import (
+from ...agents.control.laws import AgentConfig
+from ...agents.peer.keys import RunKeys
+from ...agents.peer.runtime import (
     INJECT_ENV,
     InjectedPublisher,
     Injector,
@@ -102,7 +95,7 @@ from ..agents.runtime import (
     queue_callback,
     token_callback,
 )
-from ..agents.wire import (
+from ...agents.peer.wire import (
     VERSION,
     FloatEncoder,
     FloatStream,
@@ -111,9 +104,16 @@ from ..agents.wire import (
     Verifier,
     check_version,
 )
-from .plant_host import RemotePlant
-from .plants import FmuPlant, Plant
-from .transport import AgentReply, RunSetup
+from ...errors import (
+    BipformError,
+    ParticipantError,
+    PeerError,
+    ProtocolError,
+    TransportTimeout,
+)
+from ..plants.fmu import FmuPlant, Plant
+from ..plants.host import RemotePlant
+from ..transport import AgentReply, RunSetup
 
 __all__ = ["ZenohTransport", "free_port"]
 
@@ -207,7 +207,7 @@ class ZenohTransport:
         waits at most that long for eta_j(k) (``spec.link_policy_of(scenario)``); every
         timeout must be shorter than ``timeout``. None: the configurations as given.
     inject : fault injection on this process's puts of r, MEAS and CONTROL
-        (:class:`~bipform.agents.runtime.InjectSpec` or its text); default off.
+        (:class:`~bipform.agents.peer.runtime.InjectSpec` or its text); default off.
     agent_inject : injection text for the agent processes (spawned: ``$BIPFORM_INJECT``;
         external: ``--inject`` in the printed commands), or ``{agent id: text}`` for the
         processes hosting those agents (key 0: every agent not named); default off.
@@ -655,7 +655,7 @@ class ZenohTransport:
             argv = [
                 self._python,
                 "-m",
-                "bipform.agents.peer_main",
+                "bipform.agents.peer.main",
                 *self._agent_args(group, join_timeout),
             ]
             # only what this transport was asked for: an inherited variable does not leak

@@ -4,7 +4,7 @@
 
 Each log is what ``bipform run`` writes: the plants are the scenario's FMUs (built with the
 machine's C compiler), the six controllers are separate Zenoh peer processes on 127.0.0.1,
-and the orchestrator records every signal with :class:`~bipform.orchestrator.mcaplog.McapLogger`.
+and the orchestrator records every signal with :class:`~bipform.orchestrator.log.mcaplog.McapLogger`.
 
 - paper_example_state.mcap   specs/paper_example.toml, law (16), 100 steps
 - paper_example_output.mcap  specs/paper_example_output.toml, law (50), 100 steps
@@ -32,7 +32,7 @@ LOGS = {
 
 def main(argv: list[str] | None = None) -> int:
     from bipform.orchestrator.cli import run_to_log
-    from bipform.orchestrator.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
     os.chdir(ROOT)  # the logs record the spec path relative to the repository root
     fmu_dir = Path(tempfile.mkdtemp(prefix="bipform-testdata-"))

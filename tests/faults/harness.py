@@ -9,9 +9,9 @@
 
 The run is what ``bipform run`` does, for real: the scenario's plants are FMUs stepped by
 the lock-step master (:func:`bipform.orchestrator.master.run`), every controller is its own
-Zenoh peer process (:class:`~bipform.orchestrator.zenoh_transport.ZenohTransport`, one agent
+Zenoh peer process (:class:`~bipform.orchestrator.transports.zenoh_transport.ZenohTransport`, one agent
 per process, 127.0.0.1, multicast scouting off), and every step goes to an MCAP log
-(:class:`~bipform.orchestrator.mcaplog.McapLogger`, ``threaded=False``). An injector observer,
+(:class:`~bipform.orchestrator.log.mcaplog.McapLogger`, ``threaded=False``). An injector observer,
 after the logger, acts when step k is complete:
 
 ``kill-agent``         SIGKILL agent I's process (then reaps it, so the exit status is known)
@@ -234,7 +234,7 @@ class Injector:
         self.configs: tuple = ()
 
     def start(self, info: Any) -> None:
-        from bipform.agents.laws import agent_configs
+        from bipform.agents.control.laws import agent_configs
 
         self.configs = tuple(agent_configs(info.scenario, info.design))
         self._bytes = self.logger.bytes_written
@@ -297,7 +297,7 @@ class Injector:
         it = self.intruder
         assert it is not None
         if k == a.connect_at:
-            from bipform.agents.keys import RunKeys
+            from bipform.agents.peer.keys import RunKeys
 
             subs = subscribers(self.configs, RunKeys(self.tr.run_id))
             self.subs = subs
@@ -383,12 +383,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))  # crashing FMUs: no core files
 
-    from bipform.agents.design import design
+    from bipform.agents.control.design import design
     from bipform.orchestrator.cli import _inject_options, load_resolved
+    from bipform.orchestrator.log.mcaplog import McapLogger
     from bipform.orchestrator.master import new_run_id, run
-    from bipform.orchestrator.mcaplog import McapLogger
     from bipform.orchestrator.spec import link_policy_of
-    from bipform.orchestrator.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
     sc = load_resolved(args.spec, quiet=True)
     dsg = design(sc, sc.run.law)

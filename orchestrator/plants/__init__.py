@@ -1,0 +1,1 @@
+"""bipform.orchestrator.plants."""
