@@ -652,7 +652,7 @@ def _reference_payload(k: int, t: float, values, norm=None, *, scalar: bool = Fa
 )
 def test_native_step_payloads_are_built():
     """The install builds orchestrator/log/_logfast.c (setup.py): the runs and the tests use it."""
-    from bipform.orchestrator import mcaplog, mcapwrite
+    from bipform.orchestrator.log import mcaplog, mcapwrite
 
     assert mcaplog._FILL is not None and mcapwrite._FRAME is not None
 
