@@ -409,3 +409,21 @@ def test_run_id_ok() -> None:
     assert validate_run_id("paper_example-2024.01") == "paper_example-2024.01"
     with pytest.raises(ValueError, match="agent id"):
         RunKeys("r").eta(-1)
+
+
+def test_hkdf_sha256_matches_rfc5869_test_cases():
+    from bipform.agents.peer.wire import hkdf_sha256
+
+    # RFC 5869, A.1 (basic) and A.3 (zero-length salt and info)
+    okm = hkdf_sha256(
+        bytes([0x0B] * 22), bytes(range(0xF0, 0xFA)), salt=bytes(range(0x0D)), length=42
+    )
+    assert okm.hex() == (
+        "3cb25f25faacd57a90434f64d0362f2a2d2d0a90cf1a5a4c5db02d56ecc4c5bf34007208d5b887185865"
+    )
+    okm = hkdf_sha256(bytes([0x0B] * 22), b"", salt=b"", length=42)
+    assert okm.hex() == (
+        "8da4e775a563c18f715f802a063c5a31b8a11f5c5ee1879ec3454e5f3c738d2d9d201395faa4b61a96c8"
+    )
+    # labels separate keys
+    assert hkdf_sha256(b"s" * 32, b"a") != hkdf_sha256(b"s" * 32, b"b")

@@ -163,6 +163,7 @@ __all__ = [
     "Message",
     "Signer",
     "Verifier",
+    "hkdf_sha256",
     "run_key",
     "run_tag",
     "peek_version",
@@ -263,6 +264,23 @@ def run_key(secret: bytes, run_id: str) -> bytes:
     if len(secret) < MIN_SECRET:
         raise ValueError(f"secret: expected at least {MIN_SECRET} bytes, got {len(secret)}")
     return hmac.digest(secret, b"bipform/v1/" + run_id.encode("ascii"), "sha256")
+
+
+def hkdf_sha256(secret: bytes, info: bytes, *, salt: bytes = b"bipform", length: int = 32) -> bytes:
+    """HKDF-SHA256 (RFC 5869): extract with ``salt``, expand to ``length`` bytes for ``info``.
+
+    The one key-derivation function of the project: every key derived from a run secret (per
+    process, per link, the log seal) is ``hkdf_sha256(secret, label)`` with a label that names
+    what the key is for, so two uses never share a key.
+    """
+    if not 1 <= length <= 255 * 32:
+        raise ValueError(f"hkdf length: expected 1..{255 * 32} bytes, got {length}")
+    prk = hmac.digest(salt, secret, "sha256")
+    out, block = b"", b""
+    for counter in range(1, -(-length // 32) + 1):
+        block = hmac.digest(prk, block + info + bytes([counter]), "sha256")
+        out += block
+    return out[:length]
 
 
 def run_tag(run_id: str) -> bytes:
