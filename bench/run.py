@@ -11,7 +11,11 @@ Rows (same scenarios, same steps):
    ``bare_signed`` the same loop with every step message signed and checked by the runtime's
                 encoders and checkers (still no law, FMUs or log): the floor of an
                 authenticated lock-step;
-5. ``full``     ``bipform run`` over Zenoh with FMUs and MCAP logging.
+5. ``full``     the master over Zenoh with FMUs and MCAP logging (log not sealed);
+   ``full_sealed`` the same with the sealed log ``bipform run`` writes (seal.py);
+   ``full_nolog`` the same without a log;
+6. ``log``      the MCAP logger alone writing the reference simulation's steps (no run):
+   ``log_sealed`` the same sealed; their difference is the sealing cost per step.
 
 Each (row, scenario) runs in a fresh subprocess (so peak RSS is its own), ``--repeat`` times,
 the repetitions interleaved across the rows; the table gives medians.
@@ -32,7 +36,18 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ROWS = ("refsim", "local", "libcosim", "bare", "bare_signed", "full", "full_nolog")
+ROWS = (
+    "refsim",
+    "local",
+    "libcosim",
+    "bare",
+    "bare_signed",
+    "full",
+    "full_sealed",
+    "full_nolog",
+    "log",
+    "log_sealed",
+)
 
 
 def _scenario(name: str):
@@ -72,7 +87,9 @@ def measure(row: str, scen: str, steps: int) -> dict:
         t0 = time.perf_counter()
         simulate(sc, d, steps)
         dt = time.perf_counter() - t0
-    elif row in ("local", "full", "full_nolog"):
+    elif row in ("log", "log_sealed"):
+        dt = _log_row(sc, d, steps, sealed=row == "log_sealed")
+    elif row in ("local", "full", "full_sealed", "full_nolog"):
         from bipform.orchestrator.master import build_plants, run
 
         fmu_dir = Path(tempfile.gettempdir()) / "bipform-bench-fmus" / scen
@@ -83,11 +100,12 @@ def measure(row: str, scen: str, steps: int) -> dict:
             from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
             transport = ZenohTransport(agents_per_process=_agents_per_process(N))
-            if row == "full":
+            if row in ("full", "full_sealed"):
                 from bipform.orchestrator.log.mcaplog import McapLogger
 
                 log = Path(tempfile.mkdtemp()) / "bench.mcap"
-                observers.append(McapLogger(str(log), threaded=True))
+                seal = os.urandom(32) if row == "full_sealed" else None
+                observers.append(McapLogger(str(log), threaded=True, seal_secret=seal))
         # the master's rate counts only the step loop (not start-up)
         res = run(
             sc, steps=steps, participants=parts, transport=transport, observers=observers, design=d
@@ -143,6 +161,26 @@ def measure(row: str, scen: str, steps: int) -> dict:
     out["steps_per_s"] = steps / dt
     out["us_per_agent_step"] = dt / (steps * N) * 1e6
     return out
+
+
+def _log_row(sc, d, steps: int, *, sealed: bool) -> float:
+    """Seconds the logger (threaded, as ``bipform run`` uses it) takes for ``steps`` steps of
+    the reference simulation, start to finish."""
+    from bipform.agents.control.refsim import simulate
+    from bipform.orchestrator.log.mcaplog import McapLogger
+    from bipform.orchestrator.log.testing import records_from_trajectory, refsim_run_info
+    from bipform.orchestrator.observers import RunResult
+
+    recs = records_from_trajectory(sc, d, simulate(sc, d, steps))
+    info = refsim_run_info(sc, d, steps=steps, run_id="bench-log")
+    log = Path(tempfile.mkdtemp()) / "bench.mcap"
+    logger = McapLogger(log, threaded=True, seal_secret=os.urandom(32) if sealed else None)
+    t0 = time.perf_counter()
+    logger.start(info)
+    for rec in recs:
+        logger.step_complete(rec.k, rec)
+    logger.finish(RunResult("ok", steps))
+    return time.perf_counter() - t0
 
 
 def _child(row: str, scen: str, steps: int) -> dict:
@@ -257,6 +295,19 @@ def _print_table(table: list[dict]) -> None:
             parts.append(
                 "MCAP logging adds "
                 f"{100 * (nolog['steps_per_s'] / full['steps_per_s'] - 1):.1f} % per step"
+            )
+        sealed = by.get((scen, "full_sealed"))
+        if full and sealed and "error" not in full and "error" not in sealed:
+            parts.append(
+                "sealing the log adds "
+                f"{100 * (full['steps_per_s'] / sealed['steps_per_s'] - 1):.1f} % per step (full)"
+            )
+        lg, lgs = by.get((scen, "log")), by.get((scen, "log_sealed"))
+        if lg and lgs and "error" not in lg and "error" not in lgs:
+            us = 1e6 / lgs["steps_per_s"] - 1e6 / lg["steps_per_s"]
+            parts.append(
+                f"logger per step {1e6 / lg['steps_per_s']:.1f} us, sealed "
+                f"{1e6 / lgs['steps_per_s']:.1f} us (+{us:.1f} us)"
             )
         if parts:
             print(f"  {scen}: " + "; ".join(parts))

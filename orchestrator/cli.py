@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -120,6 +121,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument("spec")
     r.add_argument("--out", "-o", help="MCAP log to write (default runs/<scenario>.mcap)")
+    r.add_argument(
+        "--key-file",
+        help="where the run's key file goes (the run secret, hex, mode 0600; default: the log's "
+        "path with .key): bipform verify --key FILE checks the log's seals with it",
+    )
     r.add_argument("--steps", type=int, help="number of steps (default: the spec's run.steps)")
     r.add_argument(
         "--controller",
@@ -552,9 +558,15 @@ def run_to_log(
     run_id=None,
     timeout=10.0,
     progress=True,
+    key_file=None,
 ):
-    """Load, run with the MCAP logger (and a progress bar), return (result, log path)."""
+    """Load, run with the sealing MCAP logger (and a progress bar), return (result, log path).
+
+    The run secret is made here and written to ``key_file`` (default: the log's path with
+    ``.key``, mode 0600) before the run starts; the log is sealed with it (``res.key_file``).
+    """
     from .log.mcaplog import McapLogger
+    from .log.seal import write_key_file
     from .master import run
     from .progress import ProgressBar
 
@@ -564,7 +576,10 @@ def run_to_log(
         suffix = "" if law == sc.run.law else f"_{law}"
         out = str(Path("runs") / f"{sc.name}{suffix}.mcap")
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    observers: list[Any] = [McapLogger(out, threaded=True)]
+    secret = os.urandom(32)
+    key_path = Path(key_file) if key_file is not None else Path(out).with_suffix(".key")
+    write_key_file(key_path, secret)
+    observers: list[Any] = [McapLogger(out, threaded=True, seal_secret=secret)]
     if progress:
         observers.append(ProgressBar())
     res = run(
@@ -577,10 +592,12 @@ def run_to_log(
         fmi_version=fmi,
         fmu_dir=fmu_dir,
         run_id=run_id,
+        secret=secret,
         timeout=timeout,
         plant_factory=getattr(transport, "plant_factory", None),
     )
     res.log_path = out
+    res.key_file = str(key_path)
     return res, out
 
 
@@ -597,6 +614,9 @@ def _summary(res, out: str) -> str:
     if rej:
         lines.append("rejected messages: " + ", ".join(f"{k} {v}" for k, v in rej.items()))
     lines.append(f"log: {out}")
+    key = getattr(res, "key_file", None)
+    if key:
+        lines.append(f"key: {key} (bipform verify --key {key} {out} checks the log's seals)")
     return "\n".join(lines)
 
 
@@ -613,6 +633,7 @@ def _run(args: argparse.Namespace) -> int:
         run_id=args.run_id,
         timeout=args.timeout,
         progress=not args.no_progress,
+        key_file=args.key_file,
     )
     print(_summary(res, out))
     if res.error:
@@ -659,7 +680,9 @@ def _demo(args: argparse.Namespace) -> int:
             from .log.verify import verify_log
         except ImportError:
             continue
-        rep = verify_log(out)
+        from .log.verify import read_key_file
+
+        rep = verify_log(out, secret=read_key_file(res.key_file))
         print(rep.table())
         status |= 0 if rep.ok else 1
         try:

@@ -82,6 +82,7 @@ class RunResult:
     converged: bool | None = None
     steps_per_second: float | None = None
     log_path: str | None = None
+    key_file: str | None = None  # the run's key file (bipform run: verify --key)
 
 
 class Observer(Protocol):

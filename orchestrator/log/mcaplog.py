@@ -94,6 +94,7 @@ from ...agents.control.model import Scenario
 from ...errors import BipformError
 from ..observers import RunInfo, RunResult, StepRecord
 from .mcapwrite import COMPRESSIONS, NATIVE_LOG, McapWriter, SealedChunk
+from .seal import SEAL_SCHEMA, SEAL_SCHEME, SEAL_TOPIC, LogSealer, log_key
 
 __all__ = [
     "LOG_FORMAT",
@@ -344,6 +345,9 @@ class McapLogger:
         runs, and handing every step to a thread only adds GIL hand-offs. ``finish`` waits
         for the thread first; an error in it surfaces at the next call. A crash loses the
         open chunk and at most the two closed chunks not yet written.
+    seal_secret : the run secret: seal the log (``seal.py``, specs/log.md "Sealed logs")
+        with the log key derived from it and the run id; every chunk ends with a seal on
+        ``/bipform/seal``. None: no seal (``bipform verify --key`` then fails).
     """
 
     def __init__(
@@ -356,6 +360,7 @@ class McapLogger:
         fsync: bool = False,
         message_index: bool = True,
         threaded: bool = False,
+        seal_secret: bytes | None = None,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise LogError(
@@ -369,6 +374,9 @@ class McapLogger:
         self.flush_interval = flush_interval
         self.fsync = fsync
         self.message_index = message_index
+        self._seal_secret = seal_secret
+        self._sealer: LogSealer | None = None
+        self._seal_channel = 0
         self._file: io.BufferedWriter | None = None
         self._writer: McapWriter | None = None
         self._info: RunInfo | None = None
@@ -438,8 +446,13 @@ class McapLogger:
         self._info = info
         sc = info.scenario
         # chunks are closed by this class, at step boundaries
+        if self._seal_secret is not None:
+            self._sealer = LogSealer(log_key(self._seal_secret, info.run_id))
         self._writer = w = McapWriter(
-            self._file, compression=self.compression, message_index=self.message_index
+            self._file,
+            compression=self.compression,
+            message_index=self.message_index,
+            tap=None if self._sealer is None else self._sealer.absorb,
         )
         w.start(profile="", library=f"bipform/{_version('bipform')}")
         spec_file = Path(info.spec_path).name if info.spec_path else f"{sc.name}.toml"
@@ -457,6 +470,7 @@ class McapLogger:
                 "N": str(sc.N),
                 "log_format": LOG_FORMAT,
                 "started_utc": _utc_now(),
+                **({"seal": SEAL_SCHEME} if self._sealer is not None else {}),
             },
         )
         w.add_metadata(
@@ -538,6 +552,9 @@ class McapLogger:
             if j in self._errors_at:
                 self._slots.append(next(norms))
         self._slots.append(n + sc.N)
+        if self._sealer is not None:
+            sid = w.register_schema("bipform.Seal", "jsonschema", _dumps(SEAL_SCHEMA))
+            self._seal_channel = w.register_channel(SEAL_TOPIC, "json", sid, {"signal": "seal"})
         self._pieces = tuple(p.encode() for p in self._template.split("%s"))
         self._slots_i32 = np.array(self._slots, dtype=np.int32)
         self._sizes_i32 = np.array(self._sizes, dtype=np.int32)
@@ -699,6 +716,7 @@ class McapLogger:
             self._close_file()
             return
         try:
+            self._seal()
             self._writer.close_chunk()
             self._writer.add_metadata(
                 "bipform.result",
@@ -714,6 +732,7 @@ class McapLogger:
                     "finished_utc": _utc_now(),
                 },
             )
+            self._seal(final=True)
             self._writer.finish()
             if self._file is not None:
                 self._file.flush()
@@ -730,6 +749,7 @@ class McapLogger:
     def _flush(self) -> None:
         """Close the chunk: write it (here, or in the writer thread) and flush the file."""
         assert self._writer is not None
+        self._seal()
         sealed = self._writer.seal_chunk()  # None if it has no messages
         self._chunk_bytes = 0
         self._last_flush = time.monotonic()
@@ -740,6 +760,16 @@ class McapLogger:
             self._thread = threading.Thread(target=self._drain, name="bipform-mcap", daemon=True)
             self._thread.start()
         self._queue.put(sealed)  # waits while two chunks are not yet written
+
+    def _seal(self, *, final: bool = False) -> None:
+        """End the open chunk with a seal over everything since the last one (when sealing
+        and the chunk has step messages, or ``final``: the seal after ``bipform.result``)."""
+        w, info = self._writer, self._info
+        if self._sealer is None or w is None or info is None:
+            return
+        if final or w.open_messages:
+            t_ns = info.time_ns(max(self._next_k - 1, 0))
+            self._sealer.seal_chunk(w, self._seal_channel, self._next_k, t_ns, final=final)
 
     def _write_chunk(self, sealed: SealedChunk | None) -> None:
         assert self._writer is not None and self._file is not None
@@ -843,7 +873,8 @@ class LogData:
     ``metadata`` holds the raw records (name -> str dict; a name written twice keeps the
     last); ``run``, ``scenario_info``, ``design``, ``result``, ``fmus`` and ``versions`` are
     the parsed ones. ``truncated`` is True when the file has no footer (killed writer,
-    cut file) or a record could not be read; ``problems`` says what and where.
+    cut file) or a record could not be read; ``problems`` says what and where. Seal messages
+    (``/bipform/seal``) are not a channel here: ``seals`` counts them, unchecked.
     """
 
     path: Path
@@ -858,6 +889,7 @@ class LogData:
     message_count: int
     log_time_order_ok: bool
     first_disorder: str | None = None
+    seals: int = 0
 
     # -- parsed metadata ----------------------------------------------------------------
     @property
@@ -1077,6 +1109,8 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
     channels: dict[int, Channel] = {}
     rows: dict[int, dict[str, list[Any]]] = {}
     message_count = 0
+    seal_ids: set[int] = set()
+    seals = 0
     last_time = -1
     order_ok = True
     first_disorder = None
@@ -1104,6 +1138,9 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
             elif isinstance(rec, Schema):
                 schemas.setdefault(rec.id, rec)
             elif isinstance(rec, Channel):
+                if rec.topic == SEAL_TOPIC:
+                    seal_ids.add(rec.id)
+                    continue
                 channels.setdefault(rec.id, rec)
             elif isinstance(rec, Metadata):
                 metadata[rec.name] = dict(rec.metadata)
@@ -1112,6 +1149,9 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
                     rec.name, rec.media_type, bytes(rec.data), rec.log_time, rec.create_time
                 )
             elif isinstance(rec, Message):
+                if rec.channel_id in seal_ids:
+                    seals += 1  # checked by seal.check_seals (bipform verify --key)
+                    continue
                 message_count += 1
                 if rec.log_time < last_time and order_ok:
                     order_ok = False
@@ -1188,4 +1228,5 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
         message_count=message_count,
         log_time_order_ok=order_ok,
         first_disorder=first_disorder,
+        seals=seals,
     )

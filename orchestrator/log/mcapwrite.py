@@ -174,10 +174,18 @@ class McapWriter:
     compression : chunk compression, ``"zstd"``, ``"lz4"`` or ``"none"``.
     message_index : write Message Index records after each chunk (and their offsets in the
         Chunk Index); without them readers that seek fall back to reading whole chunks.
+    tap : called with the bytes of every record written outside chunks (Header, Metadata,
+        Attachment), as it is written; the bytes written stay the same. With
+        :attr:`open_records` it lets a sealer (``seal.py``) see every record in file order.
     """
 
     def __init__(
-        self, stream: BinaryIO, *, compression: str = "zstd", message_index: bool = True
+        self,
+        stream: BinaryIO,
+        *,
+        compression: str = "zstd",
+        message_index: bool = True,
+        tap: Callable[[bytes], None] | None = None,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise ValueError(f"compression: expected one of {COMPRESSIONS}, got {compression!r}")
@@ -185,6 +193,7 @@ class McapWriter:
         self._compression = "" if compression == "none" else compression
         self._compress = _compressor(compression)
         self._message_index = message_index
+        self._tap = tap
         self._started = False
         self._finished = False
         self.position = 0
@@ -211,6 +220,22 @@ class McapWriter:
     def finished(self) -> bool:
         return self._finished
 
+    @property
+    def open_messages(self) -> int:
+        """Messages in the open chunk."""
+        return self._chunk_messages
+
+    @property
+    def open_records(self) -> bytes:
+        """A copy of the open chunk's records (uncompressed), in order."""
+        return bytes(self._chunk)
+
+    def _write_record(self, rec: bytes) -> None:
+        """Write a record outside chunks (and show it to the tap)."""
+        self._write(rec)
+        if self._tap is not None:
+            self._tap(rec)
+
     def _write(self, data: bytes) -> None:
         self._stream.write(data)
         self.position += len(data)
@@ -228,7 +253,8 @@ class McapWriter:
         if self._started:
             raise ValueError("MCAP writer: start() called twice")
         self._started = True
-        self._write(MAGIC + _record(_HEADER, _string(profile) + _string(library)))
+        self._write(MAGIC)
+        self._write_record(_record(_HEADER, _string(profile) + _string(library)))
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
         """Add a Schema record (to the open chunk and the summary); returns its id."""
@@ -334,7 +360,7 @@ class McapWriter:
         self._metadata_indexes.append(
             _record(_METADATA_INDEX, struct.pack("<QQ", self.position, len(rec)) + _string(name))
         )
-        self._write(rec)
+        self._write_record(rec)
 
     def add_attachment(
         self,
@@ -363,7 +389,7 @@ class McapWriter:
                 + _string(media_type),
             )
         )
-        self._write(rec)
+        self._write_record(rec)
 
     def close_chunk(self) -> bool:
         """Write the open chunk and its message indexes, if it holds messages.

@@ -32,6 +32,10 @@ hashes             the spec attachment and every FMU model description match the
                    hashed again.
 transport          rejected / late / duplicate counts of the run's transport; fails if a
                    rejected message was used.
+authentic          with the run's key (``--key FILE``): every seal of the log verifies (the
+                   HMAC chain of ``seal.py`` over every record, in order), nothing follows the
+                   last seal, and a complete file ends with the final seal; a truncated file
+                   is "authentic up to step k". Without a key: skipped, "unchecked".
 =================  ==========================================================================
 
 Relative residuals are taken against the sum of the absolute values of the terms (the
@@ -59,6 +63,7 @@ from ...agents.control.design import design as make_design
 from ...agents.control.graph import SignedGraph
 from ...agents.control.refsim import simulate
 from .mcaplog import LogData, LogError, expected_topics, read_log
+from .seal import check_seals, log_key
 
 __all__ = [
     "Check",
@@ -86,6 +91,7 @@ CHECK_NAMES = (
     "replay",
     "hashes",
     "transport",
+    "authentic",
 )
 EPS = float(np.finfo(float).eps)
 
@@ -345,8 +351,10 @@ class _Ctx:
         rel: float,
         law_tol: float,
         tol_thirdparty: float = 0.1,
+        secret: bytes | None = None,
     ) -> None:
         self.log = log
+        self.secret = secret
         self.tol = tol
         self.tol_thirdparty = tol_thirdparty
         self.rate_margin = rate_margin
@@ -1095,6 +1103,28 @@ def _check_transport(c: _Ctx) -> Check:
     return Check("transport", used == 0, figure, detail, value=float(sum(counts.values())))
 
 
+def _check_authentic(c: _Ctx) -> Check:
+    sealed = f"the log holds {c.log.seals} seals" if c.log.seals else "the log holds no seal"
+    if c.secret is None:
+        return Check(
+            "authentic",
+            True,
+            "unchecked (no key)",
+            f"authenticity unchecked: {sealed}; give --key FILE (the run's key file)",
+            skipped=True,
+        )
+    run_id = c.log.run.get("run_id")
+    if not run_id:
+        return Check("authentic", False, "no run id", "bipform.run has no run_id: no log key")
+    try:
+        data = c.log.path.read_bytes()
+    except OSError as exc:
+        raise _Unavailable(f"{c.log.path}: {exc.strerror or exc}") from None
+    rep = check_seals(data, log_key(c.secret, str(run_id)))
+    figure, detail = rep.verdict()
+    return Check("authentic", rep.ok, figure, detail, value=float(rep.steps - 1))
+
+
 _CHECKS: dict[str, Callable[[_Ctx], Check]] = {
     "completeness": _check_completeness,
     "run_status": _check_run_status,
@@ -1110,6 +1140,7 @@ _CHECKS: dict[str, Callable[[_Ctx], Check]] = {
     "replay": _check_replay,
     "hashes": _check_hashes,
     "transport": _check_transport,
+    "authentic": _check_authentic,
 }
 
 
@@ -1121,10 +1152,12 @@ def verify_data(
     rel: float = 1e-9,
     law_tol: float = 1e-12,
     tol_thirdparty: float = 0.1,
+    secret: bytes | None = None,
     debug: bool = False,
 ) -> Report:
-    """Run every check on an already read log (see the module docstring)."""
-    c = _Ctx(log, tol, rate_margin, rel, law_tol, tol_thirdparty)
+    """Run every check on an already read log (see the module docstring); ``secret``: the
+    run secret, for the ``authentic`` check (None: unchecked)."""
+    c = _Ctx(log, tol, rate_margin, rel, law_tol, tol_thirdparty, secret)
     checks = []
     for name, fn in _CHECKS.items():
         try:
@@ -1153,13 +1186,15 @@ def verify_log(path: str | os.PathLike[str], **options: Any) -> Report:
 
     Options: ``tol`` (final |e|, |eta - d r|, |xhat - x|; default 1e-6), ``rate_margin``
     (allowed excess of the decay rate over the slowest mode, 0.1), ``rel`` (design and
-    replay, 1e-9), ``law_tol`` (consistency, derived signals, plant model, 1e-12).
+    replay, 1e-9), ``law_tol`` (consistency, derived signals, plant model, 1e-12),
+    ``secret`` (the run secret: check the seals).
     """
     return verify_data(read_log(path), **options)
 
 
 def verify_main(argv: Sequence[str] | None = None) -> int:
-    """``bipform verify RUN.mcap [--tol T] [--json]``: exit 0 all pass, 1 a failure, 2 usage."""
+    """``bipform verify RUN.mcap [--key FILE] [--tol T] [--json]``: exit 0 all pass, 1 a
+    failure, 2 usage (a key file that cannot be read)."""
     ap = argparse.ArgumentParser(
         prog="bipform verify",
         description="Check a recorded run (MCAP log) against the paper's properties.",
@@ -1196,12 +1231,26 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
         help="final formation error bound of agents whose plant is a third-party FMU "
         "(identified, possibly nonlinear; default 0.1)",
     )
+    ap.add_argument(
+        "--key",
+        metavar="FILE",
+        help="the run's key file (the run secret in hex, written by bipform run): check that "
+        "the log is the one the run's orchestrator sealed (the authentic check); without it "
+        "authenticity is unchecked",
+    )
     ap.add_argument("--json", action="store_true", help="print a machine-readable report")
     ap.add_argument("--debug", action="store_true", help="show tracebacks")
     try:
         args = ap.parse_args(list(argv) if argv is not None else None)
     except SystemExit as exc:
         return int(exc.code) if isinstance(exc.code, int) else 2
+    secret = None
+    if args.key is not None:
+        try:
+            secret = read_key_file(args.key)
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            print(f"error: --key {args.key}: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
+            return 2
     try:
         report = verify_log(
             args.log,
@@ -1210,6 +1259,7 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
             rel=args.rel,
             law_tol=args.law_tol,
             tol_thirdparty=args.tol_thirdparty,
+            secret=secret,
             debug=args.debug,
         )
     except (LogError, OSError) as exc:
@@ -1222,3 +1272,11 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
     else:
         print(report.table())
     return 0 if report.ok else 1
+
+
+def read_key_file(path: str | os.PathLike[str]) -> bytes:
+    """The run secret in a key file (hex, as ``bipform run`` writes it); ValueError if it is
+    not a hex secret, OSError if it cannot be read."""
+    from ...agents.peer.wire import secret_from_hex
+
+    return secret_from_hex(Path(path).read_text(encoding="ascii"), source="key file")

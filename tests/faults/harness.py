@@ -413,7 +413,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         agent_inject=agent_inject,
     )
     timed = TimedTransport(zt)
-    logger = McapLogger(args.out, threaded=False)
+    logger = McapLogger(args.out, threaded=False, seal_secret=secret)
     injector = Injector(args, zt, timed, logger, status, intruder)
     t0 = time.monotonic()
     try:
