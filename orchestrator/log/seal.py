@@ -300,7 +300,10 @@ def check_seals(data: bytes, key: bytes) -> SealReport:
                 except (ValueError, KeyError, TypeError) as exc:
                     return report(f"seal at {place}: unreadable ({exc})")
                 if n != seals + 1:
-                    return report(f"seal at {place}: number {n}, expected {seals + 1}")
+                    return report(
+                        f"seal {n} at {place} where seal {seals + 1} is due: seals (and the "
+                        "records they seal) were removed, repeated or moved"
+                    )
                 mac.update(_TRAILER(n, s, f))
                 want = mac.digest()
                 if not hmac.compare_digest(want, tag):
