@@ -10,13 +10,15 @@ without a problem: only the seal can tell.
 
 from __future__ import annotations
 
+import json
 import struct
 import zlib
 from dataclasses import dataclass, field
 
+import numpy as np
 from bipform.orchestrator.log.mcaplog import scan_records
 from bipform.orchestrator.log.mcapwrite import MAGIC
-from bipform.orchestrator.log.seal import _chunk_records, _framed
+from bipform.orchestrator.log.seal import SEAL_TOPIC, _chunk_records, _framed
 
 MESSAGE, CHUNK, MESSAGE_INDEX, DATA_END = 0x05, 0x06, 0x07, 0x0F
 
@@ -112,4 +114,56 @@ def channel_ids(items: list[Item]) -> dict[str, int]:
                     cid = struct.unpack_from("<H", r, 9)[0]
                     (n,) = struct.unpack_from("<I", r, 13)
                     out[r[17 : 17 + n].decode()] = cid
+    return out
+
+
+def content_positions(data: bytes) -> dict[str, list[int]]:
+    """File offsets of the message payload bytes (seals excluded), the Metadata records and
+    the Attachment records of a log whose chunks are uncompressed."""
+    seal = channel_ids(explode(data))[SEAL_TOPIC]
+    out: dict[str, list[int]] = {"message data": [], "metadata": [], "attachment": []}
+    for opcode, start, end in scan_records(data)[0]:
+        if opcode == 0x0C:
+            out["metadata"].extend(range(start, end))
+        elif opcode == 0x09:
+            out["attachment"].extend(range(start, end))
+        elif opcode == CHUNK:
+            (clen,) = struct.unpack_from("<I", data, start + 37)
+            assert clen == 0, "compression none: the records lie in the file as they are"
+            base = start + 9 + 32 + 8
+            (rlen,) = struct.unpack_from("<Q", data, start + 41)
+            for op, rec, at in _framed(data[base : base + rlen], "chunk"):
+                if op == MESSAGE and message_data(rec)[0] != seal:
+                    out["message data"].extend(range(base + at + 31, base + at + len(rec)))
+    return out
+
+
+def uncompressed(data: bytes) -> bytes:
+    """The same log with every chunk stored uncompressed (its seals still verify)."""
+    items = explode(data)
+    for it in items:
+        if isinstance(it, Chunk):
+            it.compression = ""
+    return implode(items)
+
+
+def one_ulp(items: list[Item], topic: str, k: int, entry: int) -> list[Item]:
+    """A copy of ``items`` with entry ``entry`` of ``topic``'s value at step k one ulp up."""
+    cid = channel_ids(items)[topic]
+    out: list[Item] = []
+    done = False
+    for it in items:
+        if isinstance(it, Chunk):
+            it = Chunk(it.compression, list(it.records))
+            for j, rec in enumerate(it.records):
+                if done or rec[0] != MESSAGE or message_data(rec)[0] != cid:
+                    continue
+                obj = json.loads(rec[31:])
+                if obj["k"] == k:
+                    obj["value"][entry] = float(np.nextafter(obj["value"][entry], np.inf))
+                    it.records[j] = with_data(rec, json.dumps(obj, separators=(",", ":")).encode())
+                    done = True
+        out.append(it)
+    if not done:
+        raise KeyError(f"{topic}: no message of step {k}")
     return out

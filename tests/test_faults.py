@@ -55,7 +55,9 @@ GRACE = 1.0  # s: what the agents get to exit after stop / abort before being te
 END_BOUND = TIMEOUT + 1.0 + GRACE + 2.0 + 2.0
 LEASE = 10.0  # s: Zenoh's default lease: the latest a peer may notice a vanished session
 RUN_TIMEOUT = 120.0  # s: hard bound on one harness process
-SECRETS = {name: bytes([n]) * 32 for n, name in enumerate(("clean", "dup", "out", "ins"), 1)}
+SECRETS = {
+    name: bytes([n]) * 32 for n, name in enumerate(("clean", "dup", "out", "ins", "kill"), 1)
+}
 TAG = f"{os.getpid()}"
 
 _SUMMARY: dict[str, dict[str, Any]] = {}
@@ -214,10 +216,17 @@ def run_harness(
     return Outcome(name, run_id, log, proc, out, err, status, t_exit)
 
 
-def verify_cli(path: Path) -> dict[str, Any]:
-    """``bipform verify --json PATH``: exit 0 (all pass) or 1 (a check failed), never 2+."""
+def verify_cli(path: Path, *, secret: bytes | None = None) -> dict[str, Any]:
+    """``bipform verify --json PATH [--key KEYFILE]``: exit 0 (all pass) or 1 (a check
+    failed), never 2+. ``secret``: the run's secret, written to a key file for ``--key``."""
+    key: list[str] = []
+    if secret is not None:
+        from bipform.orchestrator.log.seal import write_key_file
+
+        write_key_file(path.with_suffix(".key"), secret)
+        key = ["--key", str(path.with_suffix(".key"))]
     r = subprocess.run(
-        [*_bipform_cli(), "verify", "--json", str(path)],
+        [*_bipform_cli(), "verify", "--json", str(path), *key],
         capture_output=True,
         text=True,
         timeout=120,
@@ -318,11 +327,12 @@ def faulty_spec(faulty_fmu: Path, mode: int, step: int) -> Path:
 
 # -- the reference ----------------------------------------------------------------------------
 def test_clean_run_verifies_and_rejects_nothing(clean):
-    rep = verify_cli(clean.log)
+    rep = verify_cli(clean.log, secret=SECRETS["clean"])
     assert rep["ok"], [
         (c["name"], c["figure"], c["detail"]) for c in rep["checks"] if c["status"] == "FAIL"
     ]
     assert rep["complete_up_to"] == STEPS - 1
+    assert rep["by_name"]["authentic"]["figure"] == f"authentic up to step {STEPS - 1}, final seal"
     stats = _log_stats(clean.log)
     assert stats["rejected"] == {}, stats["rejected"]  # the listening intruder sent nothing
     assert set(stats["direct_from"]) == {str(i) for i in range(1, 7)}  # callbacks from k <= 1
@@ -451,12 +461,13 @@ def test_orchestrator_killed_at_step_k(work, fmu_dir, clean):
         "kill-orchestrator",
         "--at",
         str(k),
+        secret=SECRETS["kill"],
         fmu_dir=fmu_dir,
     )
     assert o.returncode == -signal.SIGKILL, o.describe()
     assert o.fault is not None and o.fault["k"] == k
     gone = o.t_gone - o.fault["t"]
-    rep = verify_cli(o.log)
+    rep = verify_cli(o.log, secret=SECRETS["kill"])
     flushed = o.fault["flushed"]
     record(
         "orchestrator SIGKILL",
@@ -477,9 +488,123 @@ def test_orchestrator_killed_at_step_k(work, fmu_dir, clean):
     up = rep["complete_up_to"]
     assert rep["by_name"]["completeness"]["figure"].startswith(f"complete up to step {up} ")
     assert rep["by_name"]["run_status"]["figure"] == "no result record"
+    # the cut log is authentic up to its last sealed step: the last complete chunk's
+    authentic = rep["by_name"]["authentic"]
+    assert authentic["status"] == "pass", authentic
+    assert authentic["figure"] == f"authentic up to step {up} (truncated)", authentic
     assert_same_signals(clean.log, o.log, up + 1)
     assert gone <= LEASE
     _no_orphans(o)
+
+
+# -- sealed logs ------------------------------------------------------------------------------
+def test_edited_logs_fail_authentic(work, fmu_dir, clean):
+    """The clean run's log (real FMUs, Zenoh peers), edited by someone without the run's key:
+    every edit fails the authentic check of ``bipform verify --key``; the 1-ulp edits and the
+    re-simulated log pass every other check (only the seal tells them apart)."""
+    import random
+
+    from bipform.orchestrator.log.seal import check_seals, log_key
+    from bipform.orchestrator.log.testing import rewrite_log
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from logtamper import Chunk, content_positions, explode, implode, one_ulp, uncompressed
+
+    key = log_key(SECRETS["clean"], clean.run_id)
+    data = clean.log.read_bytes()
+    items = explode(data)
+    assert check_seals(implode(items), key).ok  # the tool itself breaks no seal
+    edits: dict[str, bytes] = {}
+    for topic, k, entry in (("/agent/1/u", 10, 0), ("/agent/4/u", 77, 1), ("/agent/6/y", 119, 0)):
+        edits[f"1 ulp {topic} k={k}"] = implode(one_ulp(items, topic, k, entry))
+    chunks = [i for i, it in enumerate(items) if isinstance(it, Chunk)]
+
+    def edited(fn) -> bytes:
+        copy = [
+            Chunk(it.compression, list(it.records)) if isinstance(it, Chunk) else it for it in items
+        ]
+        fn(copy)
+        return implode(copy)
+
+    def swap(it):
+        r = it[chunks[1]].records
+        r[10], r[11] = r[11], r[10]
+
+    edits["two messages swapped"] = edited(swap)
+    edits["a message removed"] = edited(lambda it: it[chunks[1]].records.pop(12))
+    edits["a chunk removed"] = edited(lambda it: it.pop(chunks[1]))
+    metadata = [i for i, it in enumerate(items) if isinstance(it, bytes) and it[0] == 0x0C]
+    attachments = [i for i, it in enumerate(items) if isinstance(it, bytes) and it[0] == 0x09]
+
+    def replace_in(index: int, old: bytes, new: bytes):
+        def fn(it):
+            assert old in it[index], old
+            it[index] = it[index].replace(old, new, 1)
+
+        return fn
+
+    edits["design gain changed"] = edited(replace_in(metadata[2], b'"K1"', b'"K2"'))
+    edits["result status changed"] = edited(replace_in(metadata[-1], b"ok", b"OK"))
+    edits["spec attachment changed"] = edited(replace_in(attachments[0], b"vehicle", b"Vehicle"))
+    edits["FMU description changed"] = edited(replace_in(attachments[1], b"fmiModel", b"fmiMOdel"))
+    copy = rewrite_log(clean.log, work / "clean_mcap_writer_copy.mcap")
+    edits["copied by the mcap package's Writer"] = copy.read_bytes()
+    # single-byte edits of message data, metadata and attachments (sampled)
+    flat = uncompressed(data)
+    assert check_seals(flat, key).ok
+    rng = random.Random(18)
+    flips = 0
+    for region, positions in content_positions(flat).items():
+        for pos in rng.sample(positions, min(100, len(positions))):
+            b = bytearray(flat)
+            b[pos] ^= 0x01
+            edits[f"byte {pos} ({region})"] = bytes(b)
+            flips += 1
+    accepted = [name for name, d in edits.items() if check_seals(d, key).ok]
+    # the same edits through bipform verify: the 1-ulp logs pass every check but authentic
+    for name in [n for n in edits if n.startswith("1 ulp")]:
+        path = work / f"clean_{name.replace(' ', '_').replace('/', '_')}.mcap"
+        path.write_bytes(edits[name])
+        rep = verify_cli(path, secret=SECRETS["clean"])
+        assert rep["failed"] == ["authentic"], (name, rep["failed"])
+        assert verify_cli(path)["ok"]  # without the key nothing is caught
+    # a re-simulation from other initial conditions, with the real tool, claiming the run id
+    spec = work / "resimulated.toml"
+    spec.write_text(
+        SPEC.read_text().replace("x0 = [2.0, 1.0, 0.0, 0.0]", "x0 = [2.5, 1.0, 0.0, 0.0]")
+    )
+    fake = work / "resimulated.mcap"
+    r = subprocess.run(
+        [*_bipform_cli(), "run", str(spec), "-o", str(fake), "--steps", str(STEPS)]
+        + ["--transport", "local", "--run-id", clean.run_id, "--no-progress"]
+        + ["--fmu-dir", str(fmu_dir / "resimulated")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    rep = verify_cli(fake, secret=SECRETS["clean"])
+    assert rep["failed"] == ["authentic"], rep["failed"]
+    tried = len(edits) + 1
+    record(
+        "log edits without the key (1 ulp, order, metadata, ...)",
+        step=None,
+        detected=not accepted,
+        detect_s=None,
+        bound_s=None,
+        end_s=None,
+        end_bound_s=None,
+        error=f"authentic FAIL on {tried - len(accepted)} of {tried} edited logs "
+        f"({flips} single-byte edits)",
+        complete_up_to=STEPS - 1,
+        expected_up_to=STEPS - 1,
+        log_intact=True,
+        orphans=0,
+        forged_sent=tried,
+        forged_deliveries=tried,
+        forged_accepted=len(accepted),
+    )
+    assert not accepted, accepted[:5]
 
 
 # -- FMUs -------------------------------------------------------------------------------------

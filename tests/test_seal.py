@@ -12,10 +12,8 @@ from __future__ import annotations
 import io
 import json
 import random
-import struct
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +23,15 @@ from bipform.orchestrator.log.mcapwrite import McapWriter
 from bipform.orchestrator.log.seal import SEAL_TOPIC, check_seals, log_key, write_key_file
 from bipform.orchestrator.log.testing import assert_log_ok, rewrite_log, write_refsim_log
 from bipform.orchestrator.log.verify import verify_log, verify_main
-
-from logtamper import Chunk, channel_ids, explode, implode, message_data, with_data
+from logtamper import (
+    Chunk,
+    channel_ids,
+    content_positions,
+    explode,
+    implode,
+    message_data,
+    one_ulp,
+)
 
 SECRET = bytes(range(1, 33))
 RUN_ID = "seal-test-run"
@@ -102,33 +107,9 @@ def test_recompressing_keeps_the_seal(logs):
 
 
 # -- every byte of the content ----------------------------------------------------------------
-def _content_positions(data: bytes) -> dict[str, list[int]]:
-    """File offsets of message payload bytes (seals excluded), metadata and attachment
-    records of an uncompressed log."""
-    from bipform.orchestrator.log.seal import _framed
-
-    items = explode(data)
-    seal = channel_ids(items)[SEAL_TOPIC]
-    out: dict[str, list[int]] = {"message data": [], "metadata": [], "attachment": []}
-    for opcode, start, end in scan_records(data)[0]:
-        if opcode == 0x0C:
-            out["metadata"].extend(range(start, end))
-        elif opcode == 0x09:
-            out["attachment"].extend(range(start, end))
-        elif opcode == 0x06:
-            (clen,) = struct.unpack_from("<I", data, start + 37)
-            assert clen == 0  # compression "none": the records lie in the file as they are
-            base = start + 9 + 32 + 8
-            (rlen,) = struct.unpack_from("<Q", data, start + 41)
-            for op, rec, at in _framed(data[base : base + rlen], "chunk"):
-                if op == 0x05 and message_data(rec)[0] != seal:
-                    out["message data"].extend(range(base + at + 31, base + at + len(rec)))
-    return out
-
-
 def test_every_single_byte_change_of_the_content_is_caught(logs):
     data = logs["none"].read_bytes()
-    regions = _content_positions(data)
+    regions = content_positions(data)
     rng = random.Random(18)
     figures = {}
     for name, positions in regions.items():
@@ -148,25 +129,8 @@ def test_every_single_byte_change_of_the_content_is_caught(logs):
 
 def test_one_ulp_in_a_recorded_u_or_y_passes_every_other_check_but_not_authentic(logs, tmp_path):
     items = explode(logs["zstd"].read_bytes())
-    ids = channel_ids(items)
     for topic, k, entry in (("/agent/3/u", 25, 0), ("/agent/5/y", 31, 1)):
-        cid = ids[topic]
-        edited = [replace(it, records=list(it.records)) if isinstance(it, Chunk) else it for it in items]
-        done = False
-        for it in edited:
-            if not isinstance(it, Chunk) or done:
-                continue
-            for j, rec in enumerate(it.records):
-                if rec[0] == 0x05 and message_data(rec)[0] == cid:
-                    obj = json.loads(rec[31:])
-                    if obj["k"] != k:
-                        continue
-                    obj["value"][entry] = float(np.nextafter(obj["value"][entry], np.inf))
-                    body = json.dumps(obj, separators=(",", ":")).encode()
-                    it.records[j] = with_data(rec, body)
-                    done = True
-                    break
-        assert done
+        edited = one_ulp(items, topic, k, entry)
         path = tmp_path / f"ulp_{topic.replace('/', '_')}.mcap"
         path.write_bytes(implode(edited))
         orig, got = read_log(logs["zstd"]).series(topic), read_log(path).series(topic)
@@ -181,7 +145,9 @@ def test_one_ulp_in_a_recorded_u_or_y_passes_every_other_check_but_not_authentic
 
 
 def _edited(items, fn) -> bytes:
-    items = [Chunk(it.compression, list(it.records)) if isinstance(it, Chunk) else it for it in items]
+    items = [
+        Chunk(it.compression, list(it.records)) if isinstance(it, Chunk) else it for it in items
+    ]
     fn(items)
     return implode(items)
 
@@ -312,9 +278,10 @@ def test_a_cut_log_is_authentic_up_to_its_last_sealed_step(logs, tmp_path):
     steps_of = [s for _, _, s in _seal_positions(items)]
     assert len(steps_of) == len(chunk_ends)
     rng = random.Random(7)
-    cuts = sorted({*chunk_ends[:-1], *(e + 3 for e in chunk_ends[:-1])} | {
-        rng.randrange(chunk_ends[0], chunk_ends[-2]) for _ in range(40)
-    })
+    cuts = sorted(
+        {*chunk_ends[:-1], *(e + 3 for e in chunk_ends[:-1])}
+        | {rng.randrange(chunk_ends[0], chunk_ends[-2]) for _ in range(40)}
+    )
     for cut in cuts:
         rep = check_seals(data[:cut], KEY)
         whole = [s for s, e in zip(steps_of, chunk_ends) if e <= cut]
@@ -402,10 +369,14 @@ def test_bipform_run_seals_its_log_and_writes_the_key_file(tmp_path, specs_dir):
     key = out.with_suffix(".key")
     assert f"key: {key} (bipform verify --key {key} {out}" in r.stdout
     assert key.stat().st_mode & 0o777 == 0o600
-    v = subprocess.run([*cmd, "verify", str(out), "--key", str(key)], capture_output=True, text=True)
+    v = subprocess.run(
+        [*cmd, "verify", str(out), "--key", str(key)], capture_output=True, text=True
+    )
     assert v.returncode == 0, v.stdout + v.stderr
     assert "authentic up to step 59, final seal" in v.stdout
     other = tmp_path / "other.key"
     write_key_file(other, bytes(range(32)))
-    v = subprocess.run([*cmd, "verify", str(out), "--key", str(other)], capture_output=True, text=True)
+    v = subprocess.run(
+        [*cmd, "verify", str(out), "--key", str(other)], capture_output=True, text=True
+    )
     assert v.returncode == 1 and "verdict: FAIL (authentic)" in v.stdout

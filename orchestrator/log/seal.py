@@ -80,7 +80,8 @@ _KINDS = {
 
 
 def log_key(secret: bytes, run_id: str) -> bytes:
-    """The log seal key of run ``run_id``: ``hkdf_sha256(secret, b"bipform/v2/<run_id>/log-seal")``."""
+    """The log seal key of run ``run_id``: ``hkdf_sha256(secret, b"bipform/v2/<run_id>/log-seal")``
+    (32 bytes)."""
     return hkdf_sha256(secret, b"bipform/v2/" + run_id.encode("utf-8") + b"/log-seal")
 
 
@@ -145,7 +146,9 @@ class LogSealer:
         publish time ``log_time``, sequence ``steps``) to it as its last record."""
         self.absorb(writer.open_records)
         n, tag = self.seal(steps, final=final)
-        writer.add_message(channel_id, log_time, _seal_payload(n, steps, final, tag), log_time, steps)
+        writer.add_message(
+            channel_id, log_time, _seal_payload(n, steps, final, tag), log_time, steps
+        )
 
 
 @dataclass(frozen=True)

@@ -1249,7 +1249,9 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
         try:
             secret = read_key_file(args.key)
         except (OSError, UnicodeDecodeError, ValueError) as exc:
-            print(f"error: --key {args.key}: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
+            print(
+                f"error: --key {args.key}: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr
+            )
             return 2
     try:
         report = verify_log(

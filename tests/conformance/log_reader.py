@@ -113,18 +113,24 @@ def read(path: str | Path, *, check_format: bool = True) -> Log:
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     rows: dict[int, dict[str, list[Any]]] = {}
+    seals: set[int] = set()
     for rec in records:
         if isinstance(rec, Header):
             header = {"profile": rec.profile, "library": rec.library}
         elif isinstance(rec, Schema):
             schemas.setdefault(rec.id, rec)
         elif isinstance(rec, Channel):
+            if rec.topic == "/bipform/seal":  # section 8, step 5: seals are not signals
+                seals.add(rec.id)
+                continue
             channels.setdefault(rec.id, rec)
         elif isinstance(rec, Metadata):
             metadata[rec.name] = dict(rec.metadata)  # the last record of a name wins
         elif isinstance(rec, Attachment):
             attachments[rec.name] = (rec.media_type, bytes(rec.data))
         elif isinstance(rec, Message):
+            if rec.channel_id in seals:
+                continue
             row = rows.setdefault(
                 rec.channel_id,
                 {"k": [], "seq": [], "lt": [], "pt": [], "v": [], "norm": [], "raw": []},
