@@ -88,7 +88,7 @@ def measure(row: str, scen: str, steps: int) -> dict:
         simulate(sc, d, steps)
         dt = time.perf_counter() - t0
     elif row in ("log", "log_sealed"):
-        dt = _log_row(sc, d, steps, sealed=row == "log_sealed")
+        dt = _log_row(sc, d, steps, sealed=row == "log_sealed", out=out)
     elif row in ("local", "full", "full_sealed", "full_nolog"):
         from bipform.orchestrator.master import build_plants, run
 
@@ -163,24 +163,47 @@ def measure(row: str, scen: str, steps: int) -> dict:
     return out
 
 
-def _log_row(sc, d, steps: int, *, sealed: bool) -> float:
+def _log_row(sc, d, steps: int, *, sealed: bool, out: dict) -> float:
     """Seconds the logger (threaded, as ``bipform run`` uses it) takes for ``steps`` steps of
-    the reference simulation, start to finish."""
+    the reference simulation, first step to finish. Sealed: ``out["seal_us_per_step"]`` is
+    the CPU time spent in the sealer itself (HMAC over the records, the seal messages), a
+    figure the machine's load does not blur as much as the difference of two rows."""
     from bipform.agents.control.refsim import simulate
+    from bipform.orchestrator.log import seal
     from bipform.orchestrator.log.mcaplog import McapLogger
     from bipform.orchestrator.log.testing import records_from_trajectory, refsim_run_info
     from bipform.orchestrator.observers import RunResult
 
+    spent = [0.0]
+
+    def timed(fn):
+        def run(*args, **kwargs):
+            t = time.thread_time()  # CPU time of this thread: not the waits for the GIL
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[0] += time.thread_time() - t
+
+        return run
+
+    # per chunk: the HMAC over its records and the seal message (the tap's records outside
+    # chunks, the header and metadata, are a few per run)
+    seal.LogSealer.seal_chunk = timed(seal.LogSealer.seal_chunk)  # type: ignore[method-assign]
     recs = records_from_trajectory(sc, d, simulate(sc, d, steps))
     info = refsim_run_info(sc, d, steps=steps, run_id="bench-log")
     log = Path(tempfile.mkdtemp()) / "bench.mcap"
     logger = McapLogger(log, threaded=True, seal_secret=os.urandom(32) if sealed else None)
-    t0 = time.perf_counter()
     logger.start(info)
+    spent[0] = 0.0
+    t0 = time.perf_counter()
     for rec in recs:
         logger.step_complete(rec.k, rec)
     logger.finish(RunResult("ok", steps))
-    return time.perf_counter() - t0
+    dt = time.perf_counter() - t0
+    if sealed:
+        out["seal_us_per_step"] = spent[0] / steps * 1e6
+        out["log_bytes_per_step"] = log.stat().st_size / steps
+    return dt
 
 
 def _child(row: str, scen: str, steps: int) -> dict:
@@ -239,8 +262,9 @@ def main(argv: list[str] | None = None) -> int:
                 k: statistics.median(r[k] for r in ok)
                 for k in ("steps_per_s", "us_per_agent_step", "peak_rss_mb")
             }
-            if "fmu_step_us" in ok[0]:
-                med["fmu_step_us"] = statistics.median(r["fmu_step_us"] for r in ok)
+            for extra in ("fmu_step_us", "seal_us_per_step"):
+                if extra in ok[0]:
+                    med[extra] = statistics.median(r[extra] for r in ok)
             med.update(row=row, scenario=scen, N=ok[0]["N"], steps=ok[0]["steps"], repeats=len(ok))
             med["runs_steps_per_s"] = [round(r["steps_per_s"], 1) for r in ok]  # the spread
             table.append(med)
@@ -307,7 +331,8 @@ def _print_table(table: list[dict]) -> None:
             us = 1e6 / lgs["steps_per_s"] - 1e6 / lg["steps_per_s"]
             parts.append(
                 f"logger per step {1e6 / lg['steps_per_s']:.1f} us, sealed "
-                f"{1e6 / lgs['steps_per_s']:.1f} us (+{us:.1f} us)"
+                f"{1e6 / lgs['steps_per_s']:.1f} us ({us:+.1f} us); in the sealer "
+                f"{lgs['seal_us_per_step']:.1f} us CPU per step"
             )
         if parts:
             print(f"  {scen}: " + "; ".join(parts))

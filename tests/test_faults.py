@@ -587,7 +587,7 @@ def test_edited_logs_fail_authentic(work, fmu_dir, clean):
     assert rep["failed"] == ["authentic"], rep["failed"]
     tried = len(edits) + 1
     record(
-        "log edits without the key (1 ulp, order, metadata, ...)",
+        "log edited without the run's key",
         step=None,
         detected=not accepted,
         detect_s=None,

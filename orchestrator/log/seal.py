@@ -66,6 +66,7 @@ SEAL_SCHEMA = {
 }
 _T0 = hashlib.sha256(b"bipform/log-seal/v1").digest()
 _TRAILER = struct.Struct("<QQB").pack
+_PIECE = 2047  # bytes: hashlib keeps the GIL for updates below 2048 bytes
 # MCAP opcodes
 _HEADER, _SCHEMA, _CHANNEL, _MESSAGE, _CHUNK = 0x01, 0x03, 0x04, 0x05, 0x06
 _ATTACHMENT, _METADATA, _DATA_END = 0x09, 0x0C, 0x0F
@@ -127,8 +128,19 @@ class LogSealer:
         """Seals written so far."""
 
     def absorb(self, record: bytes) -> None:
-        """Add one content record (or several, concatenated) to the current link of the chain."""
-        self._mac.update(record)
+        """Add one content record (or several, concatenated) to the current link of the chain.
+
+        Fed in pieces the hash takes without releasing the GIL: released, the writer thread
+        (McapLogger(threaded=True)) takes it and the run's thread waits for it back, about
+        10 ms per chunk measured, 20 times the hashing itself.
+        """
+        update = self._mac.update
+        if len(record) <= _PIECE:
+            update(record)
+            return
+        view = memoryview(record)
+        for start in range(0, len(record), _PIECE):
+            update(view[start : start + _PIECE])
 
     def seal(self, steps: int, *, final: bool = False) -> tuple[int, bytes]:
         """Close the current link: returns (n, T_n) and starts link n + 1."""
