@@ -18,6 +18,7 @@ The certificate lists every spectral radius with pass/fail; the Kronecker observ
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from fractions import Fraction
 from typing import Any
 
 import numpy as np
@@ -34,6 +35,8 @@ __all__ = [
     "Design",
     "design",
     "solve_regulator",
+    "RegulatorSolution",
+    "EXACT_LIMIT",
     "lqr_gain",
     "place_gain",
     "filter_gain",
@@ -82,6 +85,8 @@ class AgentGains:
     d: float
     g: float
     regulator_residual: float
+    regulator_path: str = ""
+    regulator_equations_residual: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -142,6 +147,8 @@ class Design:
                     "d": a.d,
                     "g": a.g,
                     "regulator_residual": a.regulator_residual,
+                    "regulator_path": a.regulator_path,
+                    "regulator_equations_residual": a.regulator_equations_residual,
                 }
                 for a in self.agents
             ],
@@ -212,30 +219,287 @@ def exosystem(leader: Leader) -> tuple[np.ndarray, np.ndarray]:
     return S_v, C_v
 
 
+EXACT_LIMIT = 64
+"""Decoupled blocks of the regulator equations up to this many unknowns are solved in exact
+rational arithmetic (larger blocks: LU with iterative refinement on exact residuals)."""
+REFINE_STEPS = 4
+
+
+@dataclass(frozen=True)
+class RegulatorSolution:
+    """Solution (X, U) of the regulator equations (15) and how it was obtained.
+
+    Attributes
+    ----------
+    X, U : (n, q) and (m, q) float arrays, q = h + p; correctly rounded on path ``"exact"``.
+    residual : max-abs residual of (15) at the returned (rounded) X, U, evaluated exactly.
+    path : ``"exact"`` (every decoupled block solved in rational arithmetic, rounded once),
+        ``"refined"`` (a block above :data:`EXACT_LIMIT` unknowns: LU plus iterative
+        refinement on exact residuals) or ``"lstsq"`` (non-square or rank-deficient system:
+        minimum-norm least squares).
+    blocks : number of decoupled blocks the Kronecker system splits into (its sparsity
+        pattern's connected components; unknowns in other blocks are structurally exact 0).
+    """
+
+    X: np.ndarray
+    U: np.ndarray
+    residual: float
+    path: str
+    blocks: int
+    exact: tuple[tuple[Fraction, ...], ...] | None = field(default=None, repr=False, compare=False)
+
+    def feedforward(self, K1: np.ndarray) -> np.ndarray:
+        """``[K2, K3] = U - K1 X`` (m, q); from the exact (X, U), rounded once, when known.
+
+        On path ``"exact"`` the result is the correctly rounded value of ``U - K1 X`` for the
+        float ``K1`` given (entries that are exactly zero come out as exact zeros).
+        """
+        K1 = np.asarray(K1, dtype=float)
+        if self.exact is None:
+            return self.U - K1 @ self.X
+        n, q = self.X.shape
+        m = self.U.shape[0]
+        Xe, Ue = _split(self.exact, n, m, q)
+        K1e = [[Fraction(float(v)) for v in row] for row in K1]
+        out = np.empty((m, q))
+        for i in range(m):
+            for c in range(q):
+                acc = Ue[i][c]
+                for j in range(n):
+                    if K1e[i][j] and Xe[j][c]:
+                        acc -= K1e[i][j] * Xe[j][c]
+                out[i, c] = float(acc)
+        return out
+
+
+def _split(
+    exact: tuple[tuple[Fraction, ...], ...], n: int, m: int, q: int
+) -> tuple[tuple[tuple[Fraction, ...], ...], tuple[tuple[Fraction, ...], ...]]:
+    return exact[:n], exact[n : n + m]
+
+
+def _fractions(M: np.ndarray) -> list[list[Fraction]]:
+    return [[Fraction(float(v)) for v in row] for row in np.asarray(M, dtype=float)]
+
+
+def _regulator_rows(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, S_v: np.ndarray, C_v: np.ndarray
+) -> tuple[list[dict[int, Fraction]], list[Fraction]]:
+    """The equations (15) as exact sparse rows over ``vec X`` (column-major) then ``vec U``.
+
+    Row (r, c), r < n: ``sum_j X_rj S_jc - A_rj X_jc - B_rj U_jc = 0``; row (r, c), r < p:
+    ``sum_j C_rj X_jc + D_rj U_jc = (C_v)_rc``. Coefficients are exact sums of the float inputs
+    (e.g. ``S_cc - A_rr``), never rounded.
+    """
+    n, m = B.shape
+    p = C.shape[0]
+    q = S_v.shape[0]
+    Af, Bf, Cf, Df, Sf, Cvf = map(_fractions, (A, B, C, D, S_v, C_v))
+
+    def xi(r: int, c: int) -> int:
+        return c * n + r
+
+    def ui(j: int, c: int) -> int:
+        return n * q + c * m + j
+
+    rows: list[dict[int, Fraction]] = []
+    rhs: list[Fraction] = []
+    for c in range(q):
+        for r in range(n):
+            row: dict[int, Fraction] = {}
+            for j in range(q):
+                if Sf[j][c]:
+                    row[xi(r, j)] = row.get(xi(r, j), Fraction(0)) + Sf[j][c]
+            for j in range(n):
+                if Af[r][j]:
+                    row[xi(j, c)] = row.get(xi(j, c), Fraction(0)) - Af[r][j]
+            for j in range(m):
+                if Bf[r][j]:
+                    row[ui(j, c)] = -Bf[r][j]
+            rows.append({k: v for k, v in row.items() if v})
+            rhs.append(Fraction(0))
+        for r in range(p):
+            row = {}
+            for j in range(n):
+                if Cf[r][j]:
+                    row[xi(j, c)] = Cf[r][j]
+            for j in range(m):
+                if Df[r][j]:
+                    row[ui(j, c)] = Df[r][j]
+            rows.append(row)
+            rhs.append(Cvf[r][c])
+    return rows, rhs
+
+
+def _blocks(rows: list[dict[int, Fraction]], nvars: int) -> list[tuple[list[int], list[int]]]:
+    """Connected components of the sparsity pattern: (equation indices, unknown indices)."""
+    parent = list(range(nvars))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for row in rows:
+        keys = list(row)
+        for k in keys[1:]:
+            ra, rb = find(keys[0]), find(k)
+            if ra != rb:
+                parent[rb] = ra
+    eqs: dict[int, list[int]] = {}
+    var: dict[int, list[int]] = {}
+    for v in range(nvars):
+        var.setdefault(find(v), []).append(v)
+    for e, row in enumerate(rows):
+        if row:
+            eqs.setdefault(find(next(iter(row))), []).append(e)
+    return [(eqs.get(root, []), vs) for root, vs in var.items()]
+
+
+def _eliminate(
+    rows: list[dict[int, Fraction]], rhs: list[Fraction]
+) -> dict[int, Fraction] | None:
+    """Exact Gaussian elimination of a square sparse block; None when it is singular."""
+    work = [(dict(r), b) for r, b in zip(rows, rhs)]
+    done: list[tuple[int, dict[int, Fraction], Fraction]] = []
+    while work:
+        k = min(range(len(work)), key=lambda t: len(work[t][0]))
+        row, b = work.pop(k)
+        if not row:
+            return None
+        v = min(row, key=lambda t: sum(t in r for r, _ in work))  # least fill-in
+        piv = row[v]
+        for idx, (other, ob) in enumerate(work):
+            f = other.get(v)
+            if f is None:
+                continue
+            f = f / piv
+            for key, val in row.items():
+                nv = other.get(key, Fraction(0)) - f * val
+                if nv:
+                    other[key] = nv
+                else:
+                    other.pop(key, None)
+            work[idx] = (other, ob - f * b)
+        done.append((v, row, b))
+    sol: dict[int, Fraction] = {}
+    for v, row, b in reversed(done):
+        acc = b
+        for key, val in row.items():
+            if key != v:
+                acc -= val * sol[key]
+        sol[v] = acc / row[v]
+    return sol
+
+
+def _refine(rows: list[dict[int, Fraction]], rhs: list[Fraction], vs: list[int]) -> dict[int, Fraction]:
+    """LU solve of a large block, refined on exact residuals; the sum of corrections is kept exact."""
+    pos = {v: t for t, v in enumerate(vs)}
+    M = np.zeros((len(rows), len(vs)))
+    for e, row in enumerate(rows):
+        for key, val in row.items():
+            M[e, pos[key]] = float(val)
+    lu = sla.lu_factor(M)
+    x = [Fraction(0)] * len(vs)
+    for _ in range(REFINE_STEPS):
+        res = [b - sum((val * x[pos[key]] for key, val in row.items()), Fraction(0)) for row, b in zip(rows, rhs)]
+        dx = sla.lu_solve(lu, np.array([float(r) for r in res]))
+        if not np.any(dx):
+            break
+        x = [xv + Fraction(float(d)) for xv, d in zip(x, dx)]
+    return {v: x[t] for t, v in enumerate(vs)}
+
+
+def _exact_residual(
+    rows: list[dict[int, Fraction]], rhs: list[Fraction], x: list[Fraction]
+) -> float:
+    worst = Fraction(0)
+    for row, b in zip(rows, rhs):
+        r = abs(sum((val * x[key] for key, val in row.items()), Fraction(0)) - b)
+        worst = max(worst, r)
+    return float(worst)
+
+
 def solve_regulator(
     A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, S_v: np.ndarray, C_v: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, float]:
+) -> RegulatorSolution:
     """Solve the output-regulation equations (15) for (X, U).
 
-    ``X S_v = A X + B U`` and ``0 = C X + D U - C_v``, vectorised column-major:
-    ``(S_v^T (x) I - I (x) A) vec X - (I (x) B) vec U = 0``. Returns (X, U, residual); for
-    m > p the minimum-norm solution is returned.
+    ``X S_v = A X + B U`` and ``0 = C X + D U - C_v`` form, vectorised column-major, the
+    Kronecker system ``[S_v^T (x) I - I (x) A, -I (x) B; I (x) C, I (x) D] [vec X; vec U] =
+    [0; vec C_v]`` of ``(n + m) q`` unknowns, q = h + p. Its sparsity pattern splits into
+    decoupled blocks (e.g. one per axis when every matrix is ``kron(., I_2)``); unknowns of a
+    block with zero right-hand side are exact zeros. For m = p each block is square and is
+    solved exactly in rational arithmetic (``fractions``) and rounded once, so X and U are the
+    correctly rounded solution (blocks above :data:`EXACT_LIMIT` unknowns: LU with iterative
+    refinement on exact residuals). Non-square (m != p) or singular systems take the
+    minimum-norm least-squares path.
+
+    Parameters
+    ----------
+    A, B, C, D : (n, n), (n, m), (p, n), (p, m) follower plant (5).
+    S_v, C_v : (q, q), (p, q) exosystem of (11) (:func:`exosystem`).
+
+    Returns
+    -------
+    RegulatorSolution with X (n, q), U (m, q), the exact residual at the rounded X, U and the path.
     """
     n, m = B.shape
     q = S_v.shape[0]
-    Iq = np.eye(q)
-    top = np.hstack([np.kron(S_v.T, np.eye(n)) - np.kron(Iq, A), -np.kron(Iq, B)])
-    bot = np.hstack([np.kron(Iq, C), np.kron(Iq, D)])
-    M = np.vstack([top, bot])
-    rhs = np.concatenate([np.zeros(n * q), C_v.reshape(-1, order="F")])
-    sol, *_ = np.linalg.lstsq(M, rhs, rcond=None)
-    X = sol[: n * q].reshape((n, q), order="F")
-    U = sol[n * q :].reshape((m, q), order="F")
-    res = max(
-        float(np.max(np.abs(X @ S_v - A @ X - B @ U), initial=0.0)),
-        float(np.max(np.abs(C @ X + D @ U - C_v), initial=0.0)),
-    )
-    return X, U, res
+    nvars = (n + m) * q
+    rows, rhs = _regulator_rows(A, B, C, D, S_v, C_v)
+    blocks = _blocks(rows, nvars)
+    x: list[Fraction] | None = [Fraction(0)] * nvars
+    path = "exact"
+    consistent = all(not b for row, b in zip(rows, rhs) if not row)
+    if m != C.shape[0] or not consistent:
+        x = None
+    else:
+        for eqs, vs in blocks:
+            if len(eqs) != len(vs):
+                x = None
+                break
+            if not any(rhs[e] for e in eqs):
+                continue  # homogeneous square block: exact zeros if it is regular
+            brows = [rows[e] for e in eqs]
+            brhs = [rhs[e] for e in eqs]
+            if len(vs) > EXACT_LIMIT:
+                sol = _refine(brows, brhs, vs)
+                path = "refined"
+            else:
+                sol = _eliminate(brows, brhs)
+                if sol is None:
+                    x = None
+                    break
+            for v, val in sol.items():
+                x[v] = val
+        if x is not None and path == "exact":
+            # a homogeneous block is only zero if it is regular: check it exactly
+            for eqs, vs in blocks:
+                if vs and not any(rhs[e] for e in eqs) and len(vs) <= EXACT_LIMIT:
+                    if _eliminate([rows[e] for e in eqs], [Fraction(0)] * len(eqs)) is None:
+                        x = None
+                        break
+    if x is None:
+        M = np.zeros((len(rows), nvars))
+        for e, row in enumerate(rows):
+            for key, val in row.items():
+                M[e, key] = float(val)
+        sol_ls, *_ = np.linalg.lstsq(M, np.array([float(b) for b in rhs]), rcond=None)
+        xf = sol_ls
+        exact = None
+        path = "lstsq"
+    else:
+        xf = np.array([float(v) for v in x])
+        exact_cols = x
+        exact = tuple(
+            tuple(exact_cols[c * n + r] for c in range(q)) for r in range(n)
+        ) + tuple(tuple(exact_cols[n * q + c * m + j] for c in range(q)) for j in range(m))
+    X = xf[: n * q].reshape((n, q), order="F")
+    U = xf[n * q :].reshape((m, q), order="F")
+    residual = _exact_residual(rows, rhs, [Fraction(float(v)) for v in xf])
+    return RegulatorSolution(X=X, U=U, residual=residual, path=path, blocks=len(blocks), exact=exact)
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -419,8 +683,9 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
             K1 = _gain_k1(f, scenario.design.K1)
         except (np.linalg.LinAlgError, ValueError) as exc:
             raise DesignError(f"followers[{idx}] ({f.name}): K1 design failed: {exc}") from None
-        X, U, res_eq = solve_regulator(f.A, f.B, f.C, f.D, S_v, C_v)
-        K23 = U - K1 @ X
+        reg = solve_regulator(f.A, f.B, f.C, f.D, S_v, C_v)
+        X, U, res_eq = reg.X, reg.U, reg.residual
+        K23 = reg.feedforward(K1)
         h = leader.h
         K2 = np.asarray(f.K2, dtype=float) if f.K2 is not None else K23[:, :h]
         K3 = np.asarray(f.K3, dtype=float) if f.K3 is not None else K23[:, h:]
@@ -434,7 +699,16 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
             float(np.max(np.abs(X @ S_v - (f.A + f.B @ K1) @ X - f.B @ K23u))),
             float(np.max(np.abs((f.C + f.D @ K1) @ X + f.D @ K23u - C_v))),
         )
-        checks.append(Check("regulator equations (15) residual", i, res_eq, 1e-8, res_eq < 1e-8))
+        checks.append(
+            Check(
+                "regulator equations (15) residual",
+                i,
+                res_eq,
+                1e-8,
+                res_eq < 1e-8,
+                f"path {reg.path}, {reg.blocks} decoupled blocks",
+            )
+        )
         checks.append(Check("B_c, D_c of (46) with the gains used", i, res47, 1e-3, res47 < 1e-3))
         checks.append(_schur_check("rho(A + B K1)", i, f.A + f.B @ K1))
         if law == "output":
@@ -465,6 +739,8 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
                 d=float(graph.d[idx]),
                 g=float(graph.g[idx]),
                 regulator_residual=res47,
+                regulator_path=reg.path,
+                regulator_equations_residual=res_eq,
             )
         )
 
