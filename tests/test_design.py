@@ -46,8 +46,9 @@ def test_regulator_reproduces_printed_K2_K3_under_the_consistent_parameters(pape
     S_v, C_v = exosystem(paper.leader)
     for i in range(6):
         A, B, C, D = _axis_plant(1 + DB[i], 1 + DA[i])  # the swapped (consistent) set
-        X, U, res = solve_regulator(A, B, C, D, S_v, C_v)
-        assert res < 1e-12
+        sol = solve_regulator(A, B, C, D, S_v, C_v)
+        X, U = sol.X, sol.U
+        assert sol.residual < 1e-12 and sol.path == "exact"
         K1 = np.kron([PRINTED_K1[i]], np.eye(2))
         K23 = U - K1 @ X
         K2 = np.kron([PRINTED_K2[i]], np.eye(2))
@@ -59,8 +60,8 @@ def test_regulator_reproduces_printed_K2_K3_under_the_consistent_parameters(pape
 def test_literal_parameters_do_not_reproduce_printed_K2(paper):
     S_v, C_v = exosystem(paper.leader)
     A, B, C, D = _axis_plant(1 + DA[1], 1 + DB[1])  # agent 2 as printed
-    X, U, _ = solve_regulator(A, B, C, D, S_v, C_v)
-    K23 = U - np.kron([PRINTED_K1[1]], np.eye(2)) @ X
+    sol = solve_regulator(A, B, C, D, S_v, C_v)
+    K23 = sol.U - np.kron([PRINTED_K1[1]], np.eye(2)) @ sol.X
     assert abs(K23[0, 2] - PRINTED_K2[1][1]) > 1e-2
 
 
