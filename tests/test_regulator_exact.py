@@ -77,13 +77,22 @@ def test_K2_K3_are_the_correctly_rounded_exact_solution(which, request):
         X, U = exact_regulator(f.A, f.B, f.C, f.D, S_v, C_v)
         K1 = _frac(a.K1)
         K23 = [
-            [U[i][c] - sum((K1[i][j] * X[j][c] for j in range(f.n)), Fraction(0)) for c in range(len(U[0]))]
+            [
+                U[i][c] - sum((K1[i][j] * X[j][c] for j in range(f.n)), Fraction(0))
+                for c in range(len(U[0]))
+            ]
             for i in range(f.m)
         ]
         want = _round(K23)
         # bit for bit: the correctly rounded values, and the exact zeros are 0.0 exactly
-        assert a.K2.tobytes() == np.ascontiguousarray(want[:, :h]).tobytes(), (a.name, a.K2 - want[:, :h])
-        assert a.K3.tobytes() == np.ascontiguousarray(want[:, h:]).tobytes(), (a.name, a.K3 - want[:, h:])
+        assert a.K2.tobytes() == np.ascontiguousarray(want[:, :h]).tobytes(), (
+            a.name,
+            a.K2 - want[:, :h],
+        )
+        assert a.K3.tobytes() == np.ascontiguousarray(want[:, h:]).tobytes(), (
+            a.name,
+            a.K3 - want[:, h:],
+        )
         assert np.array_equal(a.X, _round(X)) and np.array_equal(a.U, _round(U))
         exact_zero = np.array([[v == 0 for v in row] for row in K23])
         assert np.all(np.hstack([a.K2, a.K3])[exact_zero] == 0.0)
@@ -191,3 +200,21 @@ def test_a_real_cosimulated_run_has_the_same_floor_and_agrees_with_the_reference
     assert float(dev.max()) <= 64 * EPS, float(dev.max() / EPS)
     meas = np.max(np.abs(e), axis=1) / (EPS * np.maximum(1.0, np.max(np.abs(y), axis=1)))
     assert float(meas[200:].max()) <= 16.0, float(meas[200:].max())
+
+
+def test_a_block_above_the_exact_limit_is_refined_to_the_same_rounded_solution(
+    paper, monkeypatch
+):
+    import bipform.agents.control.design as dmod
+
+    S_v, C_v = exosystem(paper.leader)
+    for f in paper.followers:
+        exact = solve_regulator(f.A, f.B, f.C, f.D, S_v, C_v)
+        monkeypatch.setattr(dmod, "EXACT_LIMIT", 4)
+        refined = solve_regulator(f.A, f.B, f.C, f.D, S_v, C_v)
+        monkeypatch.undo()
+        assert exact.path == "exact" and refined.path == "refined"
+        assert refined.residual < 1e-15
+        ulp = np.spacing(np.abs(exact.X)) + 1e-300
+        assert np.max(np.abs(refined.X - exact.X) / ulp) <= 1.0
+        assert np.max(np.abs(refined.U - exact.U) / (np.spacing(np.abs(exact.U)) + 1e-300)) <= 1.0

@@ -221,8 +221,10 @@ def exosystem(leader: Leader) -> tuple[np.ndarray, np.ndarray]:
 
 EXACT_LIMIT = 64
 """Decoupled blocks of the regulator equations up to this many unknowns are solved in exact
-rational arithmetic (larger blocks: LU with iterative refinement on exact residuals)."""
+integer arithmetic (larger blocks: LU with iterative refinement on exact residuals)."""
 REFINE_STEPS = 4
+
+_Rows = list[dict[int, int]]
 
 
 @dataclass(frozen=True)
@@ -233,12 +235,13 @@ class RegulatorSolution:
     ----------
     X, U : (n, q) and (m, q) float arrays, q = h + p; correctly rounded on path ``"exact"``.
     residual : max-abs residual of (15) at the returned (rounded) X, U, evaluated exactly.
-    path : ``"exact"`` (every decoupled block solved in rational arithmetic, rounded once),
+    path : ``"exact"`` (every decoupled block solved in exact arithmetic, rounded once),
         ``"refined"`` (a block above :data:`EXACT_LIMIT` unknowns: LU plus iterative
-        refinement on exact residuals) or ``"lstsq"`` (non-square or rank-deficient system:
-        minimum-norm least squares).
-    blocks : number of decoupled blocks the Kronecker system splits into (its sparsity
-        pattern's connected components; unknowns in other blocks are structurally exact 0).
+        refinement on exact residuals, rounded once) or ``"lstsq"`` (non-square or singular
+        system: minimum-norm least squares).
+    blocks : number of decoupled blocks the Kronecker system splits into (the connected
+        components of its sparsity pattern).
+    exact : the unrounded solution ``[vec X; vec U]`` as fractions (None on path ``"lstsq"``).
     """
 
     X: np.ndarray
@@ -246,92 +249,78 @@ class RegulatorSolution:
     residual: float
     path: str
     blocks: int
-    exact: tuple[tuple[Fraction, ...], ...] | None = field(default=None, repr=False, compare=False)
+    exact: tuple[Fraction, ...] | None = field(default=None, repr=False, compare=False)
 
     def feedforward(self, K1: np.ndarray) -> np.ndarray:
-        """``[K2, K3] = U - K1 X`` (m, q); from the exact (X, U), rounded once, when known.
+        """``[K2, K3] = U - K1 X`` (m, q), from the unrounded (X, U) and rounded once.
 
-        On path ``"exact"`` the result is the correctly rounded value of ``U - K1 X`` for the
-        float ``K1`` given (entries that are exactly zero come out as exact zeros).
+        Exact for the float ``K1`` given, so on path ``"exact"`` this is the correctly rounded
+        value of ``U - K1 X`` (entries that are exactly zero are exact zeros). On path
+        ``"lstsq"`` it is the float product.
         """
         K1 = np.asarray(K1, dtype=float)
         if self.exact is None:
             return self.U - K1 @ self.X
         n, q = self.X.shape
         m = self.U.shape[0]
-        Xe, Ue = _split(self.exact, n, m, q)
+        x = self.exact
         K1e = [[Fraction(float(v)) for v in row] for row in K1]
         out = np.empty((m, q))
         for i in range(m):
             for c in range(q):
-                acc = Ue[i][c]
+                acc = x[n * q + c * m + i]
                 for j in range(n):
-                    if K1e[i][j] and Xe[j][c]:
-                        acc -= K1e[i][j] * Xe[j][c]
-                out[i, c] = float(acc)
+                    if K1e[i][j] and x[c * n + j]:
+                        acc -= K1e[i][j] * x[c * n + j]
+                out[i, c] = float(acc)  # Fraction -> float rounds once, correctly
         return out
 
 
-def _split(
-    exact: tuple[tuple[Fraction, ...], ...], n: int, m: int, q: int
-) -> tuple[tuple[tuple[Fraction, ...], ...], tuple[tuple[Fraction, ...], ...]]:
-    return exact[:n], exact[n : n + m]
-
-
-def _fractions(M: np.ndarray) -> list[list[Fraction]]:
-    return [[Fraction(float(v)) for v in row] for row in np.asarray(M, dtype=float)]
+def _scaled_ints(mats: tuple[np.ndarray, ...]) -> tuple[list[list[list[int]]], int]:
+    """Every entry of ``mats`` times ``2**T`` as an exact int, one T for all (dyadic floats)."""
+    ratios = [[[float(v).as_integer_ratio() for v in row] for row in M] for M in mats]
+    T = max((d.bit_length() - 1 for R in ratios for row in R for _, d in row), default=0)
+    return [[[num << (T - d.bit_length() + 1) for num, d in row] for row in R] for R in ratios], T
 
 
 def _regulator_rows(
     A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, S_v: np.ndarray, C_v: np.ndarray
-) -> tuple[list[dict[int, Fraction]], list[Fraction]]:
-    """The equations (15) as exact sparse rows over ``vec X`` (column-major) then ``vec U``.
+) -> tuple[_Rows, list[int], int]:
+    """The equations (15) as exact integer sparse rows over ``vec X`` (column-major), ``vec U``.
 
     Row (r, c), r < n: ``sum_j X_rj S_jc - A_rj X_jc - B_rj U_jc = 0``; row (r, c), r < p:
-    ``sum_j C_rj X_jc + D_rj U_jc = (C_v)_rc``. Coefficients are exact sums of the float inputs
-    (e.g. ``S_cc - A_rr``), never rounded.
+    ``sum_j C_rj X_jc + D_rj U_jc = (C_v)_rc``. All inputs are scaled by one power of two, so
+    every coefficient (e.g. ``S_cc - A_rr``) is an exact integer, never a rounded float.
     """
     n, m = B.shape
     p = C.shape[0]
     q = S_v.shape[0]
-    Af, Bf, Cf, Df, Sf, Cvf = map(_fractions, (A, B, C, D, S_v, C_v))
-
-    def xi(r: int, c: int) -> int:
-        return c * n + r
-
-    def ui(j: int, c: int) -> int:
-        return n * q + c * m + j
-
-    rows: list[dict[int, Fraction]] = []
-    rhs: list[Fraction] = []
+    (Ai, Bi, Ci, Di, Si, Cvi), T = _scaled_ints((A, B, C, D, S_v, C_v))
+    rows: _Rows = []
+    rhs: list[int] = []
     for c in range(q):
         for r in range(n):
-            row: dict[int, Fraction] = {}
+            row: dict[int, int] = {}
             for j in range(q):
-                if Sf[j][c]:
-                    row[xi(r, j)] = row.get(xi(r, j), Fraction(0)) + Sf[j][c]
+                if Si[j][c]:
+                    row[j * n + r] = row.get(j * n + r, 0) + Si[j][c]
             for j in range(n):
-                if Af[r][j]:
-                    row[xi(j, c)] = row.get(xi(j, c), Fraction(0)) - Af[r][j]
+                if Ai[r][j]:
+                    row[c * n + j] = row.get(c * n + j, 0) - Ai[r][j]
             for j in range(m):
-                if Bf[r][j]:
-                    row[ui(j, c)] = -Bf[r][j]
+                if Bi[r][j]:
+                    row[n * q + c * m + j] = -Bi[r][j]
             rows.append({k: v for k, v in row.items() if v})
-            rhs.append(Fraction(0))
+            rhs.append(0)
         for r in range(p):
-            row = {}
-            for j in range(n):
-                if Cf[r][j]:
-                    row[xi(j, c)] = Cf[r][j]
-            for j in range(m):
-                if Df[r][j]:
-                    row[ui(j, c)] = Df[r][j]
+            row = {c * n + j: Ci[r][j] for j in range(n) if Ci[r][j]}
+            row.update({n * q + c * m + j: Di[r][j] for j in range(m) if Di[r][j]})
             rows.append(row)
-            rhs.append(Cvf[r][c])
-    return rows, rhs
+            rhs.append(Cvi[r][c])
+    return rows, rhs, T
 
 
-def _blocks(rows: list[dict[int, Fraction]], nvars: int) -> list[tuple[list[int], list[int]]]:
+def _blocks(rows: _Rows, nvars: int) -> list[tuple[list[int], list[int]]]:
     """Connected components of the sparsity pattern: (equation indices, unknown indices)."""
     parent = list(range(nvars))
 
@@ -347,78 +336,83 @@ def _blocks(rows: list[dict[int, Fraction]], nvars: int) -> list[tuple[list[int]
             ra, rb = find(keys[0]), find(k)
             if ra != rb:
                 parent[rb] = ra
-    eqs: dict[int, list[int]] = {}
     var: dict[int, list[int]] = {}
     for v in range(nvars):
         var.setdefault(find(v), []).append(v)
+    eqs: dict[int, list[int]] = {root: [] for root in var}
     for e, row in enumerate(rows):
         if row:
-            eqs.setdefault(find(next(iter(row))), []).append(e)
-    return [(eqs.get(root, []), vs) for root, vs in var.items()]
+            eqs[find(next(iter(row)))].append(e)
+    return [(eqs[root], vs) for root, vs in var.items()]
 
 
-def _eliminate(
-    rows: list[dict[int, Fraction]], rhs: list[Fraction]
-) -> dict[int, Fraction] | None:
-    """Exact Gaussian elimination of a square sparse block; None when it is singular."""
-    work = [(dict(r), b) for r, b in zip(rows, rhs)]
-    done: list[tuple[int, dict[int, Fraction], Fraction]] = []
-    while work:
-        k = min(range(len(work)), key=lambda t: len(work[t][0]))
-        row, b = work.pop(k)
-        if not row:
+def _bareiss(M: list[list[int]], b: list[int]) -> tuple[list[int], int] | None:
+    """Exact solve of the square integer system ``M x = b`` (fraction-free elimination).
+
+    Returns ``(N, det)`` with ``x = N / det`` exactly, or None when M is singular.
+    """
+    k = len(M)
+    W = [row[:] + [bv] for row, bv in zip(M, b)]
+    prev = 1
+    for c in range(k):
+        piv = next((r for r in range(c, k) if W[r][c]), None)
+        if piv is None:
             return None
-        v = min(row, key=lambda t: sum(t in r for r, _ in work))  # least fill-in
-        piv = row[v]
-        for idx, (other, ob) in enumerate(work):
-            f = other.get(v)
-            if f is None:
-                continue
-            f = f / piv
-            for key, val in row.items():
-                nv = other.get(key, Fraction(0)) - f * val
-                if nv:
-                    other[key] = nv
-                else:
-                    other.pop(key, None)
-            work[idx] = (other, ob - f * b)
-        done.append((v, row, b))
-    sol: dict[int, Fraction] = {}
-    for v, row, b in reversed(done):
-        acc = b
-        for key, val in row.items():
-            if key != v:
-                acc -= val * sol[key]
-        sol[v] = acc / row[v]
-    return sol
+        W[c], W[piv] = W[piv], W[c]
+        pc = W[c]
+        for r in range(c + 1, k):
+            wr = W[r]
+            f = wr[c]
+            for j in range(c + 1, k + 1):
+                wr[j] = (wr[j] * pc[c] - f * pc[j]) // prev
+            wr[c] = 0
+        prev = pc[c]
+    det = prev
+    N = [0] * k
+    for i in range(k - 1, -1, -1):
+        acc = det * W[i][k] - sum(W[i][j] * N[j] for j in range(i + 1, k))
+        N[i], rem = divmod(acc, W[i][i])
+        if rem:  # Cramer: det * x_i is an integer; anything else is a bug
+            raise ArithmeticError("fraction-free back substitution is not exact")
+    return N, det
 
 
-def _refine(rows: list[dict[int, Fraction]], rhs: list[Fraction], vs: list[int]) -> dict[int, Fraction]:
-    """LU solve of a large block, refined on exact residuals; the sum of corrections is kept exact."""
+def _dense(rows: _Rows, vs: list[int]) -> list[list[int]]:
     pos = {v: t for t, v in enumerate(vs)}
-    M = np.zeros((len(rows), len(vs)))
+    out = [[0] * len(vs) for _ in rows]
     for e, row in enumerate(rows):
         for key, val in row.items():
-            M[e, pos[key]] = float(val)
-    lu = sla.lu_factor(M)
+            out[e][pos[key]] = val
+    return out
+
+
+def _refine(rows: _Rows, rhs: list[int], vs: list[int]) -> list[Fraction]:
+    """LU of a large block refined on exact residuals; the sum of corrections is kept exact."""
+    Mi = _dense(rows, vs)
+    scale = max(abs(v) for row in Mi for v in row)
+    lu = sla.lu_factor(np.array([[v / scale for v in row] for row in Mi]))
     x = [Fraction(0)] * len(vs)
     for _ in range(REFINE_STEPS):
-        res = [b - sum((val * x[pos[key]] for key, val in row.items()), Fraction(0)) for row, b in zip(rows, rhs)]
-        dx = sla.lu_solve(lu, np.array([float(r) for r in res]))
+        res = [
+            bv - sum((a * xv for a, xv in zip(row, x) if a), Fraction(0))
+            for row, bv in zip(Mi, rhs)
+        ]
+        dx = sla.lu_solve(lu, np.array([float(r / scale) for r in res]))
         if not np.any(dx):
             break
         x = [xv + Fraction(float(d)) for xv, d in zip(x, dx)]
-    return {v: x[t] for t, v in enumerate(vs)}
+    return x
 
 
-def _exact_residual(
-    rows: list[dict[int, Fraction]], rhs: list[Fraction], x: list[Fraction]
-) -> float:
-    worst = Fraction(0)
-    for row, b in zip(rows, rhs):
-        r = abs(sum((val * x[key] for key, val in row.items()), Fraction(0)) - b)
-        worst = max(worst, r)
-    return float(worst)
+def _residual(rows: _Rows, rhs: list[int], T: int, x: np.ndarray) -> float:
+    """Exact max-abs residual of (15) (rows scaled by ``2**T``) at the float vector ``x``."""
+    (xs,), Tx = _scaled_ints((x.reshape(1, -1),))
+    xi = xs[0]
+    worst = max(
+        (abs(sum(a * xi[k] for k, a in row.items()) - (bv << Tx)) for row, bv in zip(rows, rhs)),
+        default=0,
+    )
+    return worst / (1 << (T + Tx))  # int / int rounds once, correctly
 
 
 def solve_regulator(
@@ -429,12 +423,12 @@ def solve_regulator(
     ``X S_v = A X + B U`` and ``0 = C X + D U - C_v`` form, vectorised column-major, the
     Kronecker system ``[S_v^T (x) I - I (x) A, -I (x) B; I (x) C, I (x) D] [vec X; vec U] =
     [0; vec C_v]`` of ``(n + m) q`` unknowns, q = h + p. Its sparsity pattern splits into
-    decoupled blocks (e.g. one per axis when every matrix is ``kron(., I_2)``); unknowns of a
-    block with zero right-hand side are exact zeros. For m = p each block is square and is
-    solved exactly in rational arithmetic (``fractions``) and rounded once, so X and U are the
-    correctly rounded solution (blocks above :data:`EXACT_LIMIT` unknowns: LU with iterative
-    refinement on exact residuals). Non-square (m != p) or singular systems take the
-    minimum-norm least-squares path.
+    decoupled blocks (the p offset columns from the leader columns, and one block per axis
+    when every matrix is ``kron(., I_2)``). For m = p every block is square and is solved
+    exactly (integer fraction-free elimination of the inputs scaled to integers) and rounded
+    once, so X and U are the correctly rounded solution and structural zeros are exact zeros;
+    a block above :data:`EXACT_LIMIT` unknowns takes LU with iterative refinement on exact
+    residuals. Non-square (m != p) or singular systems take minimum-norm least squares.
 
     Parameters
     ----------
@@ -443,63 +437,49 @@ def solve_regulator(
 
     Returns
     -------
-    RegulatorSolution with X (n, q), U (m, q), the exact residual at the rounded X, U and the path.
+    RegulatorSolution: X (n, q), U (m, q), the exact residual at the rounded X, U, the path.
     """
     n, m = B.shape
     q = S_v.shape[0]
     nvars = (n + m) * q
-    rows, rhs = _regulator_rows(A, B, C, D, S_v, C_v)
+    rows, rhs, T = _regulator_rows(A, B, C, D, S_v, C_v)
     blocks = _blocks(rows, nvars)
-    x: list[Fraction] | None = [Fraction(0)] * nvars
     path = "exact"
-    consistent = all(not b for row, b in zip(rows, rhs) if not row)
-    if m != C.shape[0] or not consistent:
+    x: list[Fraction] | None = [Fraction(0)] * nvars
+    if m != C.shape[0] or any(bv for row, bv in zip(rows, rhs) if not row):
         x = None
-    else:
-        for eqs, vs in blocks:
-            if len(eqs) != len(vs):
+    for eqs, vs in blocks if x is not None else ():
+        if len(eqs) != len(vs):
+            x = None
+            break
+        brows, brhs = [rows[e] for e in eqs], [rhs[e] for e in eqs]
+        if len(vs) > EXACT_LIMIT:
+            vals = _refine(brows, brhs, vs)
+            path = "refined"
+        else:
+            sol = _bareiss(_dense(brows, vs), brhs)  # homogeneous blocks too: regular => 0
+            if sol is None:
                 x = None
                 break
-            if not any(rhs[e] for e in eqs):
-                continue  # homogeneous square block: exact zeros if it is regular
-            brows = [rows[e] for e in eqs]
-            brhs = [rhs[e] for e in eqs]
-            if len(vs) > EXACT_LIMIT:
-                sol = _refine(brows, brhs, vs)
-                path = "refined"
-            else:
-                sol = _eliminate(brows, brhs)
-                if sol is None:
-                    x = None
-                    break
-            for v, val in sol.items():
-                x[v] = val
-        if x is not None and path == "exact":
-            # a homogeneous block is only zero if it is regular: check it exactly
-            for eqs, vs in blocks:
-                if vs and not any(rhs[e] for e in eqs) and len(vs) <= EXACT_LIMIT:
-                    if _eliminate([rows[e] for e in eqs], [Fraction(0)] * len(eqs)) is None:
-                        x = None
-                        break
+            N, det = sol
+            vals = [Fraction(v, det) for v in N]
+        for v, val in zip(vs, vals):
+            x[v] = val
     if x is None:
         M = np.zeros((len(rows), nvars))
         for e, row in enumerate(rows):
             for key, val in row.items():
-                M[e, key] = float(val)
-        sol_ls, *_ = np.linalg.lstsq(M, np.array([float(b) for b in rhs]), rcond=None)
-        xf = sol_ls
-        exact = None
-        path = "lstsq"
+                M[e, key] = val / (1 << T)
+        xf, *_ = np.linalg.lstsq(M, np.array([bv / (1 << T) for bv in rhs]), rcond=None)
+        path, exact = "lstsq", None
     else:
-        xf = np.array([float(v) for v in x])
-        exact_cols = x
-        exact = tuple(
-            tuple(exact_cols[c * n + r] for c in range(q)) for r in range(n)
-        ) + tuple(tuple(exact_cols[n * q + c * m + j] for c in range(q)) for j in range(m))
+        xf = np.array([float(v) for v in x])  # Fraction -> float rounds once, correctly
+        exact = tuple(x)
     X = xf[: n * q].reshape((n, q), order="F")
     U = xf[n * q :].reshape((m, q), order="F")
-    residual = _exact_residual(rows, rhs, [Fraction(float(v)) for v in xf])
-    return RegulatorSolution(X=X, U=U, residual=residual, path=path, blocks=len(blocks), exact=exact)
+    return RegulatorSolution(
+        X=X, U=U, residual=_residual(rows, rhs, T, xf), path=path, blocks=len(blocks), exact=exact
+    )
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
