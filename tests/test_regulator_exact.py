@@ -202,9 +202,7 @@ def test_a_real_cosimulated_run_has_the_same_floor_and_agrees_with_the_reference
     assert float(meas[200:].max()) <= 16.0, float(meas[200:].max())
 
 
-def test_a_block_above_the_exact_limit_is_refined_to_the_same_rounded_solution(
-    paper, monkeypatch
-):
+def test_a_block_above_the_exact_limit_is_refined_to_the_same_rounded_solution(paper, monkeypatch):
     import bipform.agents.control.design as dmod
 
     S_v, C_v = exosystem(paper.leader)

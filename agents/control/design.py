@@ -415,6 +415,31 @@ def _residual(rows: _Rows, rhs: list[int], T: int, x: np.ndarray) -> float:
     return worst / (1 << (T + Tx))  # int / int rounds once, correctly
 
 
+def _solve_blocks(
+    rows: _Rows, rhs: list[int], blocks: list[tuple[list[int], list[int]]]
+) -> tuple[list[Fraction], str] | None:
+    """Unrounded solution block by block and the path; None if a block is non-square/singular."""
+    if any(bv for row, bv in zip(rows, rhs) if not row):
+        return None  # an equation 0 = b != 0
+    x = [Fraction(0)] * sum(len(vs) for _, vs in blocks)
+    path = "exact"
+    for eqs, vs in blocks:
+        if len(eqs) != len(vs):
+            return None
+        brows, brhs = [rows[e] for e in eqs], [rhs[e] for e in eqs]
+        if len(vs) > EXACT_LIMIT:
+            vals = _refine(brows, brhs, vs)
+            path = "refined"
+        else:
+            sol = _bareiss(_dense(brows, vs), brhs)  # homogeneous blocks too: regular => 0
+            if sol is None:
+                return None
+            vals = [Fraction(v, sol[1]) for v in sol[0]]
+        for v, val in zip(vs, vals):
+            x[v] = val
+    return x, path
+
+
 def solve_regulator(
     A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, S_v: np.ndarray, C_v: np.ndarray
 ) -> RegulatorSolution:
@@ -444,27 +469,8 @@ def solve_regulator(
     nvars = (n + m) * q
     rows, rhs, T = _regulator_rows(A, B, C, D, S_v, C_v)
     blocks = _blocks(rows, nvars)
-    path = "exact"
-    x: list[Fraction] | None = [Fraction(0)] * nvars
-    if m != C.shape[0] or any(bv for row, bv in zip(rows, rhs) if not row):
-        x = None
-    for eqs, vs in blocks if x is not None else ():
-        if len(eqs) != len(vs):
-            x = None
-            break
-        brows, brhs = [rows[e] for e in eqs], [rhs[e] for e in eqs]
-        if len(vs) > EXACT_LIMIT:
-            vals = _refine(brows, brhs, vs)
-            path = "refined"
-        else:
-            sol = _bareiss(_dense(brows, vs), brhs)  # homogeneous blocks too: regular => 0
-            if sol is None:
-                x = None
-                break
-            N, det = sol
-            vals = [Fraction(v, det) for v in N]
-        for v, val in zip(vs, vals):
-            x[v] = val
+    solved = _solve_blocks(rows, rhs, blocks) if m == C.shape[0] else None
+    x, path = solved if solved is not None else (None, "lstsq")
     if x is None:
         M = np.zeros((len(rows), nvars))
         for e, row in enumerate(rows):
