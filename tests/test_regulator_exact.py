@@ -216,3 +216,19 @@ def test_a_block_above_the_exact_limit_is_refined_to_the_same_rounded_solution(p
         ulp = np.spacing(np.abs(exact.X)) + 1e-300
         assert np.max(np.abs(refined.X - exact.X) / ulp) <= 1.0
         assert np.max(np.abs(refined.U - exact.U) / (np.spacing(np.abs(exact.U)) + 1e-300)) <= 1.0
+
+
+@pytest.mark.parametrize("spec", ["paper_example.toml", "paper_example_output.toml"])
+def test_bipform_design_json_reports_path_and_residual(spec, specs_dir, capsys):
+    import json
+
+    from bipform.orchestrator.cli import main
+
+    assert main(["design", "--json", str(specs_dir / spec)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [a["regulator_path"] for a in out["agents"]] == ["exact"] * 6
+    assert all(0.0 <= a["regulator_equations_residual"] < 1e-15 for a in out["agents"])
+    # the printed gains are the floats of the design, exact zeros included
+    assert all(a["K2"][0][1] == 0.0 and a["K3"][0][1] == 0.0 for a in out["agents"])
+    reg = [c for c in out["checks"] if c["name"] == "regulator equations (15) residual"]
+    assert len(reg) == 6 and all(c["detail"].startswith("path exact") for c in reg)
