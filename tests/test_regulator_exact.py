@@ -232,3 +232,14 @@ def test_bipform_design_json_reports_path_and_residual(spec, specs_dir, capsys):
     assert all(a["K2"][0][1] == 0.0 and a["K3"][0][1] == 0.0 for a in out["agents"])
     reg = [c for c in out["checks"] if c["name"] == "regulator equations (15) residual"]
     assert len(reg) == 6 and all(c["detail"].startswith("path exact") for c in reg)
+
+
+def test_non_finite_plant_is_a_design_error(paper):
+    from bipform.agents.control.design import DesignError
+
+    S_v, C_v = exosystem(paper.leader)
+    f = paper.followers[0]
+    A = f.A.copy()
+    A[0, 0] = np.nan
+    with pytest.raises(DesignError, match="non-finite"):
+        solve_regulator(A, f.B, f.C, f.D, S_v, C_v)

@@ -464,6 +464,10 @@ def solve_regulator(
     -------
     RegulatorSolution: X (n, q), U (m, q), the exact residual at the rounded X, U, the path.
     """
+    if not all(np.all(np.isfinite(M)) for M in (A, B, C, D, S_v, C_v)):
+        raise DesignError(
+            "regulator equations (15): A, B, C, D or the leader has non-finite entries"
+        )
     n, m = B.shape
     q = S_v.shape[0]
     nvars = (n + m) * q
