@@ -93,6 +93,7 @@ from mcap.stream_reader import StreamReader
 from ...agents.control.model import Scenario
 from ...errors import BipformError
 from ..observers import RunInfo, RunResult, StepRecord
+from .foxglove import DEFAULT_TRAIL, VIEW_METADATA, LogView
 from .mcapwrite import COMPRESSIONS, NATIVE_LOG, McapWriter, SealedChunk
 
 __all__ = [
@@ -344,6 +345,9 @@ class McapLogger:
         runs, and handing every step to a thread only adds GIL hand-offs. ``finish`` waits
         for the thread first; an error in it surfaces at the next call. A crash loses the
         open chunk and at most the two closed chunks not yet written.
+    views : also write the Foxglove view channels (``/formation/scene``, ``/formation/events``,
+        ``/formation/status``; :mod:`~bipform.orchestrator.log.foxglove`).
+    scene_trail : steps of each vehicle's trail in the scene.
     """
 
     def __init__(
@@ -356,6 +360,8 @@ class McapLogger:
         fsync: bool = False,
         message_index: bool = True,
         threaded: bool = False,
+        views: bool = True,
+        scene_trail: int = DEFAULT_TRAIL,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise LogError(
@@ -369,6 +375,9 @@ class McapLogger:
         self.flush_interval = flush_interval
         self.fsync = fsync
         self.message_index = message_index
+        self.views = views
+        self.scene_trail = int(scene_trail)
+        self._view: LogView | None = None
         self._file: io.BufferedWriter | None = None
         self._writer: McapWriter | None = None
         self._info: RunInfo | None = None
@@ -541,6 +550,8 @@ class McapLogger:
         self._pieces = tuple(p.encode() for p in self._template.split("%s"))
         self._slots_i32 = np.array(self._slots, dtype=np.int32)
         self._sizes_i32 = np.array(self._sizes, dtype=np.int32)
+        if self.views:
+            self._view = LogView(w, info, trail=self.scene_trail)
         self._flush()
 
     def step_complete(self, k: int, rec: StepRecord) -> None:
@@ -588,6 +599,8 @@ class McapLogger:
         # uncompressed chunk growth: payloads, record framing, message index entries
         framing = 31 + (16 if self.message_index else 0)
         self._chunk_bytes += sum(map(len, payloads)) + len(payloads) * framing
+        if self._view is not None:
+            self._chunk_bytes += self._view.step(k, t_ns, yr, rec.y, rec.e) + framing
         now = time.monotonic()
         if self._chunk_bytes >= self.chunk_size or (
             self.flush_interval is not None and now - self._last_flush >= self.flush_interval
@@ -699,6 +712,11 @@ class McapLogger:
             self._close_file()
             return
         try:
+            if self._view is not None:
+                try:
+                    self._view.finish(result)
+                except Exception:  # noqa: BLE001 - the view must not cost the log its summary
+                    pass
             self._writer.close_chunk()
             self._writer.add_metadata(
                 "bipform.result",
@@ -843,7 +861,9 @@ class LogData:
     ``metadata`` holds the raw records (name -> str dict; a name written twice keeps the
     last); ``run``, ``scenario_info``, ``design``, ``result``, ``fmus`` and ``versions`` are
     the parsed ones. ``truncated`` is True when the file has no footer (killed writer,
-    cut file) or a record could not be read; ``problems`` says what and where.
+    cut file) or a record could not be read; ``problems`` says what and where. ``channels``
+    holds the signal channels; ``views`` counts the messages of each Foxglove view channel
+    (scene, events, status), which are not decoded.
     """
 
     path: Path
@@ -858,6 +878,7 @@ class LogData:
     message_count: int
     log_time_order_ok: bool
     first_disorder: str | None = None
+    views: dict[str, int] = field(default_factory=dict)
 
     # -- parsed metadata ----------------------------------------------------------------
     @property
@@ -1076,6 +1097,8 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     rows: dict[int, dict[str, list[Any]]] = {}
+    view_ids: set[int] = set()  # the Foxglove view channels (foxglove.py): not signals
+    views: dict[str, int] = {}
     message_count = 0
     last_time = -1
     order_ok = True
@@ -1105,12 +1128,21 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
                 schemas.setdefault(rec.id, rec)
             elif isinstance(rec, Channel):
                 channels.setdefault(rec.id, rec)
+                if rec.metadata.get("bipform.view") == VIEW_METADATA["bipform.view"]:
+                    view_ids.add(rec.id)
             elif isinstance(rec, Metadata):
                 metadata[rec.name] = dict(rec.metadata)
             elif isinstance(rec, Attachment):
                 attachments[rec.name] = AttachmentData(
                     rec.name, rec.media_type, bytes(rec.data), rec.log_time, rec.create_time
                 )
+            elif isinstance(rec, Message) and rec.channel_id in view_ids:
+                ch = channels[rec.channel_id]
+                views[ch.topic] = views.get(ch.topic, 0) + 1
+                if rec.log_time < last_time and order_ok:
+                    order_ok = False
+                    first_disorder = f"{ch.topic} seq {rec.sequence}: log time {rec.log_time} ns"
+                last_time = max(last_time, rec.log_time)
             elif isinstance(rec, Message):
                 message_count += 1
                 if rec.log_time < last_time and order_ok:
@@ -1144,6 +1176,8 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
 
     out_channels: dict[str, ChannelData] = {}
     for cid, ch in channels.items():
+        if cid in view_ids:
+            continue
         slot = rows.get(cid, {"k": [], "seq": [], "lt": [], "pt": [], "v": [], "extra": []})
         agent, signal = parse_topic(ch.topic)
         size = int(ch.metadata.get("size", 0)) if ch.metadata.get("size", "").isdigit() else None
@@ -1188,4 +1222,5 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
         message_count=message_count,
         log_time_order_ok=order_ok,
         first_disorder=first_disorder,
+        views=views,
     )

@@ -1,0 +1,589 @@
+"""The formation as Foxglove sees it: a 3D scene, run events and run status per step.
+
+Three channels go into every log (and over ``--live``) beside the numeric signal channels:
+
+=======================  =====================  ===============================================
+``/formation/scene``     ``foxglove.SceneUpdate``  one per step k: a sphere per vehicle at its
+                                                output y_i(k) coloured by group (d_i = +1 blue,
+                                                d_i = -1 orange) with its trail (the last
+                                                ``trail`` outputs), the signed links j -> i
+                                                (a_ij > 0 green, a_ij < 0 red; pinning links
+                                                from the leader), the leader at y_r(k) and its
+                                                mirror image -y_r(k), and each group's target
+                                                formation d_i y_r(k) + delta_i (eq. (9)) as a
+                                                closed polygon
+``/formation/events``    ``foxglove.Log``       the run's events: start, convergence, non-finite
+                                                outputs, agents joined (host, pid), rejected
+                                                messages by reason, the verdict
+``/formation/status``    ``bipform.RunStatus``  the run's state when it changes: starting,
+                                                running, converged, then ok | error |
+                                                interrupted (for a state-transition panel)
+=======================  =====================  ===============================================
+
+The schemas of the ``foxglove.*`` channels are Foxglove's published JSON Schemas (the files
+under ``schemas/``, exported from ``@foxglove/schemas`` by ``tests/node/export_schemas.mjs``);
+every field the schema requires is written. All geometry is in one frame, ``formation``
+(the output plane), so no ``foxglove.FrameTransform`` is needed. A vehicle's output y_i is
+drawn at (y_1, y_2, y_3) with missing coordinates 0 (p = 1 draws on the x axis).
+
+The three channels carry the channel metadata ``bipform.view = "true"``: they are derived
+from the step records, and :func:`~bipform.orchestrator.log.mcaplog.read_log` does not
+decode them as signals. The scene's JSON text comes from a template made once per run
+(only the points change from step to step), so its cost per step is a few string joins.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from ...agents.control.design import Design
+from ...agents.control.model import Scenario
+from ..observers import RunInfo, RunResult
+
+__all__ = [
+    "SCENE_TOPIC",
+    "EVENTS_TOPIC",
+    "STATUS_TOPIC",
+    "VIEW_TOPICS",
+    "VIEW_METADATA",
+    "FRAME_ID",
+    "DEFAULT_TRAIL",
+    "CONVERGED_BELOW",
+    "SceneGeometry",
+    "FormationScene",
+    "RunEvents",
+    "foxglove_schema",
+    "status_schema",
+    "log_payload",
+    "status_payload",
+]
+
+SCENE_TOPIC = "/formation/scene"
+EVENTS_TOPIC = "/formation/events"
+STATUS_TOPIC = "/formation/status"
+VIEW_TOPICS = (SCENE_TOPIC, EVENTS_TOPIC, STATUS_TOPIC)
+#: channel metadata of the view channels (read_log skips their messages)
+VIEW_METADATA = {"bipform.view": "true"}
+FRAME_ID = "formation"
+DEFAULT_TRAIL = 30
+#: max_i |e_i(k)|_inf below which the run is "converged" (the master's threshold)
+CONVERGED_BELOW = 1e-6
+
+# foxglove.Log levels
+INFO, WARNING, ERROR = 2, 3, 4
+
+GROUP_COLORS = {1: (0.12, 0.47, 0.71, 1.0), -1: (1.0, 0.5, 0.05, 1.0)}
+LINK_COLORS = {1: (0.17, 0.63, 0.17, 0.8), -1: (0.84, 0.15, 0.16, 0.8)}
+LEADER_COLOR = (0.1, 0.1, 0.1, 1.0)
+MIRROR_COLOR = (0.55, 0.55, 0.55, 1.0)
+
+
+@cache
+def foxglove_schema(name: str) -> bytes:
+    """The JSON Schema of Foxglove's well-known type ``name`` (e.g. ``"foxglove.Log"``)."""
+    return resources.files(__package__).joinpath(f"schemas/{name}.json").read_bytes()
+
+
+def status_schema() -> dict[str, Any]:
+    """The JSON Schema of ``bipform.RunStatus`` (messages of ``/formation/status``)."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "bipform.RunStatus",
+        "description": "the run's state from step k on (written when it changes)",
+        "type": "object",
+        "properties": {
+            "k": {"type": "integer", "minimum": 0, "description": "step k"},
+            "t": {"type": "number", "description": "k * Ts in seconds"},
+            "status": {
+                "enum": ["starting", "running", "converged", "ok", "error", "interrupted"],
+                "description": "run state",
+            },
+            "max_error": {
+                "type": ["number", "null"],
+                "description": "max_i |e_i(k)|_inf at that step (null before step 0)",
+            },
+            "detail": {"type": "string"},
+        },
+        "required": ["k", "t", "status", "max_error", "detail"],
+    }
+
+
+def _stamp(t_ns: int) -> dict[str, int]:
+    return {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000}
+
+
+def log_payload(t_ns: int, level: int, message: str, *, name: str = "bipform") -> bytes:
+    """A ``foxglove.Log`` message (JSON) at time ``t_ns``."""
+    msg = {
+        "timestamp": _stamp(t_ns),
+        "level": level,
+        "message": message,
+        "name": name,
+        "file": "",
+        "line": 0,
+    }
+    return json.dumps(msg, separators=(",", ":")).encode()
+
+
+def status_payload(
+    k: int, t: float, status: str, max_error: float | None, detail: str = ""
+) -> bytes:
+    """A ``bipform.RunStatus`` message (JSON); a non-finite max_error is written as null."""
+    me = None if max_error is None or not math.isfinite(max_error) else float(max_error)
+    msg = {"k": k, "t": t, "status": status, "max_error": me, "detail": detail}
+    return json.dumps(msg, separators=(",", ":")).encode()
+
+
+# ------------------------------------------------------------------------------ geometry
+
+
+@dataclass(frozen=True)
+class SceneGeometry:
+    """What the scene draws that does not change during a run.
+
+    Attributes
+    ----------
+    names : (N,) follower names.
+    d : (N,) gauge d_i in {+1, -1} (the group of follower i).
+    delta : (N, p) output offsets delta_i of eq. (9).
+    links : the signed links ``(j, i, a_ij)`` of the augmented digraph (j = 0: the leader).
+    size : marker size in output units (from the spread of the offsets).
+    """
+
+    names: tuple[str, ...]
+    d: np.ndarray
+    delta: np.ndarray
+    links: tuple[tuple[int, int, float], ...]
+    size: float
+
+    def __post_init__(self) -> None:
+        N = len(self.names)
+        if self.d.shape != (N,) or self.delta.ndim != 2 or self.delta.shape[0] != N:
+            raise ValueError(
+                f"scene geometry: expected d of shape ({N},) and delta ({N}, p), "
+                f"got {self.d.shape} and {self.delta.shape}"
+            )
+        for j, i, _ in self.links:
+            if not (0 <= j <= N and 1 <= i <= N):
+                raise ValueError(f"scene geometry: link {j} -> {i} outside nodes 0..{N}")
+
+    @property
+    def N(self) -> int:
+        return len(self.names)
+
+    @classmethod
+    def of(cls, scenario: Scenario, design: Design) -> SceneGeometry:
+        """The geometry of a scenario with its designed graph (d_i from the gauge)."""
+        d = np.asarray(design.graph.d, dtype=float)
+        delta = np.array([np.asarray(f.delta, dtype=float).reshape(-1) for f in scenario.followers])
+        links = tuple((int(lk.src), int(lk.dst), float(lk.weight)) for lk in scenario.links)
+        spread = float(np.ptp(delta, axis=0).max()) if delta.size else 0.0
+        return cls(
+            names=tuple(f.name for f in scenario.followers),
+            d=d,
+            delta=delta,
+            links=links,
+            size=max(0.05, 0.06 * max(spread, 1.0)),
+        )
+
+    def groups(self) -> list[tuple[int, list[int]]]:
+        """[(sign, followers in polygon order)] for each non-empty group (+1 first): the
+        members ordered by the angle of delta_i around the group's mean offset."""
+        out = []
+        for sign in (1, -1):
+            members = [i for i in range(1, self.N + 1) if self.d[i - 1] == sign]
+            if not members:
+                continue
+            pts = np.array([_plane(self.delta[i - 1]) for i in members])[:, :2]
+            c = pts.mean(axis=0)
+            ang = np.arctan2(pts[:, 1] - c[1], pts[:, 0] - c[0])
+            out.append((sign, [members[j] for j in np.argsort(ang, kind="stable")]))
+        return out
+
+
+def _plane(v: np.ndarray) -> tuple[float, float, float]:
+    """An output vector as a point of the scene: (v1, v2, v3), missing coordinates 0."""
+    a = np.asarray(v, dtype=float).reshape(-1)
+    return (
+        float(a[0]) if a.size > 0 else 0.0,
+        float(a[1]) if a.size > 1 else 0.0,
+        float(a[2]) if a.size > 2 else 0.0,
+    )
+
+
+def _color(rgba: Sequence[float]) -> dict[str, float]:
+    r, g, b, a = rgba
+    return {"r": r, "g": g, "b": b, "a": a}
+
+
+_IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+_ORIGIN = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": _IDENTITY}
+_MARK = re.compile(r'"@@(\w+)@@"')
+_POINT = '{"x":%.7g,"y":%.7g,"z":%.7g}'  # 7 digits: a view, not the record
+
+
+def _slot(name: str) -> str:
+    return f"@@{name}@@"
+
+
+def _entity(eid: str, meta: Mapping[str, str], **prims: list[Any]) -> dict[str, Any]:
+    ent: dict[str, Any] = {
+        "timestamp": _slot("TS"),
+        "frame_id": FRAME_ID,
+        "id": eid,
+        "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": False,
+        "metadata": [{"key": k, "value": v} for k, v in meta.items()],
+    }
+    for kind in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts"):
+        ent[kind] = prims.get(kind, [])
+    ent["models"] = []
+    return ent
+
+
+def _line(kind: int, points: Any, rgba: Sequence[float], thickness: float) -> dict[str, Any]:
+    return {
+        "type": kind,  # 0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST
+        "pose": _ORIGIN,
+        "thickness": thickness,
+        "scale_invariant": False,
+        "points": points,
+        "color": _color(rgba),
+        "colors": [],
+        "indices": [],
+    }
+
+
+def _marker(point: str, size: float, rgba: Sequence[float]) -> dict[str, Any]:
+    return {
+        "pose": {"position": point, "orientation": _IDENTITY},
+        "size": {"x": size, "y": size, "z": size},
+        "color": _color(rgba),
+    }
+
+
+def _label(point: str, text: str, size: float) -> dict[str, Any]:
+    return {
+        "pose": {"position": point, "orientation": _IDENTITY},
+        "billboard": True,
+        "font_size": 14.0,
+        "scale_invariant": True,
+        "color": _color((0.0, 0.0, 0.0, 1.0)),
+        "text": text,
+    }
+
+
+# --------------------------------------------------------------------------------- scene
+
+
+class FormationScene:
+    """The ``foxglove.SceneUpdate`` of each step (JSON bytes), from y_r(k) and y_i(k).
+
+    Call :meth:`update` with every step's outputs (it extends the trails), then
+    :meth:`payload` for the scene of the last update. The JSON text is a template made at
+    construction with a slot per point (``{"x":..,"y":..,"z":..}``), per trail and for the
+    timestamp: a step formats N + 2 + N points and joins the trails' kept texts.
+
+    Parameters
+    ----------
+    geometry : the run's :class:`SceneGeometry`.
+    trail : outputs kept per vehicle trail (the last ``trail`` updates; >= 1).
+    """
+
+    def __init__(self, geometry: SceneGeometry, *, trail: int = DEFAULT_TRAIL) -> None:
+        if trail < 1:
+            raise ValueError(f"scene trail: expected at least 1 step, got {trail}")
+        self.geometry = g = geometry
+        self.trail = int(trail)
+        self._trails: list[deque[str]] = [deque(maxlen=self.trail) for _ in range(g.N)]
+        self._points: dict[str, str] = {}
+        self._k = -1
+        self._t_ns = 0
+        s = g.size
+        ents = [
+            _entity(
+                "leader",
+                {"node": "0", "output": "+y_r"},
+                cubes=[_marker(_slot("R"), 1.4 * s, LEADER_COLOR)],
+                texts=[_label(_slot("R"), "leader +y_r", s)],
+            ),
+            _entity(
+                "leader/mirror",
+                {"node": "0", "output": "-y_r"},
+                cubes=[_marker(_slot("M"), 1.4 * s, MIRROR_COLOR)],
+                texts=[_label(_slot("M"), "-y_r", s)],
+            ),
+        ]
+        for sign, members in g.groups():
+            rgba = GROUP_COLORS[sign][:3] + (0.6,)
+            pts = [_slot(f"G{i}") for i in members]
+            ents.append(
+                _entity(
+                    f"formation/{'+' if sign > 0 else '-'}",
+                    {"group": f"{sign:+d}", "members": ",".join(map(str, members))},
+                    lines=[_line(1, pts, rgba, 0.3 * s)],
+                    spheres=[_marker(p, 0.5 * s, rgba) for p in pts],
+                )
+            )
+        lines = []
+        for sign in (1, -1):
+            seg = []
+            for j, i, w in g.links:
+                if (w > 0) == (sign > 0) and w != 0:
+                    seg += [_slot("R" if j == 0 else f"P{j}"), _slot(f"P{i}")]
+            if seg:
+                lines.append(_line(2, seg, LINK_COLORS[sign], (0.25 if sign > 0 else 0.15) * s))
+        ents.append(_entity("links", {"positive": "green", "negative": "red"}, lines=lines))
+        for i in range(1, g.N + 1):
+            sign = 1 if g.d[i - 1] > 0 else -1
+            ents.append(
+                _entity(
+                    f"vehicle/{i}",
+                    {"name": g.names[i - 1], "group": f"{sign:+d}", "agent": str(i)},
+                    spheres=[_marker(_slot(f"P{i}"), s, GROUP_COLORS[sign])],
+                    lines=[_line(0, _slot(f"T{i}"), GROUP_COLORS[sign][:3] + (0.5,), 0.2 * s)],
+                    texts=[_label(_slot(f"P{i}"), g.names[i - 1], s)],
+                )
+            )
+        text = json.dumps({"deletions": [], "entities": ents}, separators=(",", ":"))
+        parts = _MARK.split(text)
+        self._pieces = parts[0::2]
+        self._slots = parts[1::2]
+        self._delta = [_plane(v) for v in g.delta]
+
+    @property
+    def k(self) -> int:
+        """The step of the last :meth:`update` (-1 before the first)."""
+        return self._k
+
+    def update(self, k: int, t_ns: int, y_r: np.ndarray, y: Sequence[np.ndarray]) -> bool:
+        """Take step k's leader output y_r(k) and follower outputs y_i(k).
+
+        Returns False (and changes nothing) when a coordinate is not finite: JSON and the
+        schema have no NaN, so that step has no scene.
+        """
+        g = self.geometry
+        r = _plane(y_r)
+        ps = [_plane(v) for v in y]
+        if len(ps) != g.N:
+            raise ValueError(f"scene step {k}: expected {g.N} follower outputs, got {len(ps)}")
+        if not all(map(math.isfinite, r + tuple(c for p in ps for c in p))):
+            return False
+        pts = self._points
+        pts["R"] = _POINT % r
+        pts["M"] = _POINT % (-r[0], -r[1], -r[2])
+        for i, (p, dl, trail) in enumerate(zip(ps, self._delta, self._trails), start=1):
+            text = _POINT % p
+            pts[f"P{i}"] = text
+            trail.append(text)
+            sign = float(g.d[i - 1])
+            pts[f"G{i}"] = _POINT % (sign * r[0] + dl[0], sign * r[1] + dl[1], sign * r[2] + dl[2])
+            pts[f"T{i}"] = "[" + ",".join(trail) + "]"
+        pts["TS"] = '{"sec":%d,"nsec":%d}' % divmod(t_ns, 1_000_000_000)
+        self._k, self._t_ns = k, t_ns
+        return True
+
+    def payload(self) -> bytes:
+        """The JSON of the scene at the last update (raises before the first)."""
+        if self._k < 0:
+            raise ValueError("scene: payload() before the first update()")
+        pts = self._points
+        out = [self._pieces[0]]
+        for name, piece in zip(self._slots, self._pieces[1:]):
+            out.append(pts[name])
+            out.append(piece)
+        return "".join(out).encode()
+
+
+# -------------------------------------------------------------------------------- events
+
+
+class RunEvents:
+    """The run's events and status transitions, as payloads with their step.
+
+    Feed :meth:`started`, :meth:`step` for every step and :meth:`finished`; each returns
+    the new ``(topic, payload)`` messages (``foxglove.Log`` on ``/formation/events``,
+    ``bipform.RunStatus`` on ``/formation/status``). ``step`` is cheap while nothing changes.
+    """
+
+    def __init__(self, info: RunInfo) -> None:
+        self.info = info
+        self.status = "starting"
+        self.max_error: float | None = None
+        self._last_k = -1
+        self._warned_nonfinite = False
+
+    def _t(self, k: int) -> tuple[int, float]:
+        return self.info.time_ns(max(k, 0)), max(k, 0) * self.info.Ts
+
+    def started(self) -> list[tuple[str, bytes]]:
+        info = self.info
+        sc = info.scenario
+        law = "(16)" if info.law != "output" else "(50)"
+        msg = (
+            f"run {info.run_id}: scenario {sc.name}, {sc.N} followers, law {law}, "
+            f"{info.steps} steps of Ts = {info.Ts!r} s over {info.transport}"
+            + (" (certificate forced)" if info.forced else "")
+        )
+        t_ns, t = self._t(0)
+        return [
+            (EVENTS_TOPIC, log_payload(t_ns, INFO, msg)),
+            (STATUS_TOPIC, status_payload(0, t, "starting", None, msg)),
+        ]
+
+    def step(self, k: int, max_error: float, *, drawn: bool = True) -> list[tuple[str, bytes]]:
+        """Step k is complete with max_i |e_i(k)|_inf = ``max_error``."""
+        self._last_k = k
+        self.max_error = max_error
+        out: list[tuple[str, bytes]] = []
+        t_ns, t = self._t(k)
+        if self.status == "starting":
+            self.status = "running"
+            out.append((STATUS_TOPIC, status_payload(k, t, "running", max_error)))
+        if not drawn and not self._warned_nonfinite:
+            self._warned_nonfinite = True
+            msg = f"step {k}: an output is not finite; the scene skips such steps"
+            out.append((EVENTS_TOPIC, log_payload(t_ns, WARNING, msg)))
+        if self.status == "running" and max_error < CONVERGED_BELOW:
+            self.status = "converged"
+            msg = f"step {k}: max_i |e_i| = {max_error:.3e} < {CONVERGED_BELOW:g}: converged"
+            out.append((EVENTS_TOPIC, log_payload(t_ns, INFO, msg)))
+            out.append((STATUS_TOPIC, status_payload(k, t, "converged", max_error, msg)))
+        elif self.status == "converged" and not max_error < CONVERGED_BELOW:
+            self.status = "running"
+            msg = f"step {k}: max_i |e_i| = {max_error:.3e} rose above {CONVERGED_BELOW:g}"
+            out.append((EVENTS_TOPIC, log_payload(t_ns, WARNING, msg)))
+            out.append((STATUS_TOPIC, status_payload(k, t, "running", max_error, msg)))
+        return out
+
+    def finished(self, result: RunResult) -> list[tuple[str, bytes]]:
+        """The end of the run: joins, rejected messages, faults, the verdict."""
+        k = max(self._last_k, 0)
+        t_ns, t = self._t(k)
+        out: list[tuple[str, bytes]] = []
+        stats = result.stats if isinstance(result.stats, Mapping) else {}
+        procs = stats.get("processes") or {}
+        if isinstance(procs, Mapping):
+            for name, p in sorted(procs.items(), key=lambda kv: str(kv[0])):
+                if isinstance(p, Mapping):
+                    where = ", ".join(f"{key} {p[key]}" for key in ("host", "pid") if key in p)
+                    out.append((EVENTS_TOPIC, log_payload(t_ns, INFO, f"joined: {name} ({where})")))
+        plants = stats.get("plants") or {}
+        if isinstance(plants, Mapping):
+            for name, p in sorted(plants.items(), key=lambda kv: str(kv[0])):
+                if isinstance(p, Mapping):
+                    msg = f"plant {name} served by host {p.get('host')} pid {p.get('pid')}"
+                    out.append((EVENTS_TOPIC, log_payload(t_ns, INFO, msg)))
+        rejected = stats.get("rejected") or {}
+        if isinstance(rejected, Mapping) and rejected:
+            text = ", ".join(f"{why} {n}" for why, n in sorted(rejected.items()))
+            out.append((EVENTS_TOPIC, log_payload(t_ns, WARNING, f"rejected messages: {text}")))
+        if result.error:
+            out.append((EVENTS_TOPIC, log_payload(t_ns, ERROR, f"fault: {result.error}")))
+        verdict = (
+            f"run {result.status}: {result.completed} steps"
+            + (
+                f", final max_i |e_i| = {result.max_error_final:.3e}"
+                if result.max_error_final is not None
+                else ""
+            )
+            + (
+                ""
+                if result.converged is None
+                else (", formation converged" if result.converged else ", NOT converged")
+            )
+        )
+        level = INFO if result.status == "ok" and result.converged is not False else ERROR
+        out.append((EVENTS_TOPIC, log_payload(t_ns, level, verdict)))
+        status = result.status if result.status in ("ok", "error", "interrupted") else "error"
+        self.status = status
+        out.append((STATUS_TOPIC, status_payload(k, t, status, self.max_error, verdict)))
+        return out
+
+
+def max_abs_error(e: Sequence[np.ndarray]) -> float:
+    """max_i |e_i|_inf of a step (NaN if any entry is NaN; 0 for no entries)."""
+    worst = 0.0
+    for v in e:
+        a = np.asarray(v, dtype=float)
+        if a.size:
+            m = float(np.max(np.abs(a)))
+            if math.isnan(m):
+                return math.nan
+            worst = max(worst, m)
+    return worst
+
+
+# ------------------------------------------------------------------------------ the log
+
+
+class LogView:
+    """The view channels of a log: registered on the logger's writer, written per step.
+
+    :class:`~bipform.orchestrator.log.mcaplog.McapLogger` makes one at ``start`` (after its
+    own channels), calls :meth:`step` after each step's signal messages and :meth:`finish`
+    before its summary. Messages are added with the step's log time, so the file stays in
+    log-time order; the scene's sequence is k, the events' and status' count their messages.
+    """
+
+    def __init__(self, writer: Any, info: RunInfo, *, trail: int = DEFAULT_TRAIL) -> None:
+        self.writer = w = writer
+        self.info = info
+        self.scene = FormationScene(SceneGeometry.of(info.scenario, info.design), trail=trail)
+        self.events = RunEvents(info)
+        scene_sid = w.register_schema(
+            "foxglove.SceneUpdate", "jsonschema", foxglove_schema("foxglove.SceneUpdate")
+        )
+        log_sid = w.register_schema("foxglove.Log", "jsonschema", foxglove_schema("foxglove.Log"))
+        status_sid = w.register_schema(
+            "bipform.RunStatus",
+            "jsonschema",
+            json.dumps(status_schema(), separators=(",", ":")).encode(),
+        )
+        self._ids = {
+            SCENE_TOPIC: w.register_channel(SCENE_TOPIC, "json", scene_sid, dict(VIEW_METADATA)),
+            EVENTS_TOPIC: w.register_channel(EVENTS_TOPIC, "json", log_sid, dict(VIEW_METADATA)),
+            STATUS_TOPIC: w.register_channel(
+                STATUS_TOPIC, "json", status_sid, dict(VIEW_METADATA)
+            ),
+        }
+        self._seq = {EVENTS_TOPIC: 0, STATUS_TOPIC: 0}
+        self._last_t_ns = 0
+        self._add(0, self.events.started())
+
+    def _add(self, t_ns: int, messages: list[tuple[str, bytes]]) -> int:
+        n = 0
+        for topic, payload in messages:
+            seq = self._seq[topic]
+            self._seq[topic] = seq + 1
+            self.writer.add_messages([self._ids[topic]], [payload], t_ns, t_ns, seq)
+            n += len(payload)
+        return n
+
+    def step(
+        self, k: int, t_ns: int, y_r: np.ndarray, y: Sequence[np.ndarray], e: Sequence[np.ndarray]
+    ) -> int:
+        """Write step k's scene (and any event); returns the payload bytes written."""
+        self._last_t_ns = t_ns
+        n = 0
+        drawn = self.scene.update(k, t_ns, y_r, y)
+        if drawn:
+            payload = self.scene.payload()
+            self.writer.add_messages([self._ids[SCENE_TOPIC]], [payload], t_ns, t_ns, k)
+            n += len(payload)
+        news = self.events.step(k, max_abs_error(e), drawn=drawn)
+        return n + (self._add(t_ns, news) if news else 0)
+
+    def finish(self, result: RunResult) -> None:
+        """The run's closing events and status, at the last step's time."""
+        self._add(self._last_t_ns, self.events.finished(result))
