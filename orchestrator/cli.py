@@ -242,6 +242,29 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--run-id", help="run id (default: generated)")
     r.add_argument("--force", action="store_true", help="run even if the certificate fails")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument(
+        "--live",
+        nargs="?",
+        const="127.0.0.1:8765",
+        default=None,
+        metavar="HOST:PORT",
+        help="serve the scene, errors, events and status over the Foxglove WebSocket protocol "
+        "while the run steps (default 127.0.0.1:8765), then the final state until Ctrl-C",
+    )
+    r.add_argument(
+        "--live-rate",
+        type=float,
+        default=30.0,
+        metavar="HZ",
+        help="steps sent to the live view per second at most (0: every step; default 30)",
+    )
+    r.add_argument(
+        "--live-wait",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="wait up to S seconds before step 0 for a live client subscribed to every channel",
+    )
 
     a = sub.add_parser(
         "agent",
@@ -552,6 +575,7 @@ def run_to_log(
     run_id=None,
     timeout=10.0,
     progress=True,
+    extra_observers=(),
 ):
     """Load, run with the MCAP logger (and a progress bar), return (result, log path)."""
     from .log.mcaplog import McapLogger
@@ -567,6 +591,7 @@ def run_to_log(
     observers: list[Any] = [McapLogger(out, threaded=True)]
     if progress:
         observers.append(ProgressBar())
+    observers.extend(extra_observers)
     res = run(
         sc,
         law=law,
@@ -600,7 +625,21 @@ def _summary(res, out: str) -> str:
     return "\n".join(lines)
 
 
+def _live(args: argparse.Namespace):
+    """The --live observer of ``bipform run`` (None without --live)."""
+    if args.live is None:
+        return None
+    from .live import LiveError, LiveView, parse_live_address
+
+    try:
+        host, port = parse_live_address(args.live)
+        return LiveView(host, port, rate=args.live_rate, wait=args.live_wait)
+    except LiveError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _run(args: argparse.Namespace) -> int:
+    live = _live(args)
     res, out = run_to_log(
         args.spec,
         args.out,
@@ -613,12 +652,15 @@ def _run(args: argparse.Namespace) -> int:
         run_id=args.run_id,
         timeout=args.timeout,
         progress=not args.no_progress,
+        extra_observers=[live] if live is not None else [],
     )
-    print(_summary(res, out))
+    print(_summary(res, out), flush=True)
     if res.error:
         print(f"error: {res.error}", file=sys.stderr)
-        return 1
-    return 0
+    if live is not None and live.serving:
+        print(f"live: {live.url} serves the final state; Ctrl-C to stop", file=sys.stderr, flush=True)
+        live.serve_forever()
+    return 1 if res.error else 0
 
 
 def _demo(args: argparse.Namespace) -> int:

@@ -291,8 +291,10 @@ class FormationScene:
 
     Call :meth:`update` with every step's outputs (it extends the trails), then
     :meth:`payload` for the scene of the last update. The JSON text is a template made at
-    construction with a slot per point (``{"x":..,"y":..,"z":..}``), per trail and for the
-    timestamp: a step formats N + 2 + N points and joins the trails' kept texts.
+    construction with a slot per point (``{"x":..,"y":..,"z":..}``, 7 significant digits),
+    per trail and for the timestamp: an update formats N + 2 + N points, a payload joins
+    the trails' kept texts (so a live view that sends only some steps pays little for the
+    others).
 
     Parameters
     ----------
@@ -388,7 +390,6 @@ class FormationScene:
             trail.append(text)
             sign = float(g.d[i - 1])
             pts[f"G{i}"] = _POINT % (sign * r[0] + dl[0], sign * r[1] + dl[1], sign * r[2] + dl[2])
-            pts[f"T{i}"] = "[" + ",".join(trail) + "]"
         pts["TS"] = '{"sec":%d,"nsec":%d}' % divmod(t_ns, 1_000_000_000)
         self._k, self._t_ns = k, t_ns
         return True
@@ -398,6 +399,8 @@ class FormationScene:
         if self._k < 0:
             raise ValueError("scene: payload() before the first update()")
         pts = self._points
+        for i, trail in enumerate(self._trails, start=1):
+            pts[f"T{i}"] = "[" + ",".join(trail) + "]"
         out = [self._pieces[0]]
         for name, piece in zip(self._slots, self._pieces[1:]):
             out.append(pts[name])
