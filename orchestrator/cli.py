@@ -657,7 +657,9 @@ def _run(args: argparse.Namespace) -> int:
     print(_summary(res, out), flush=True)
     if res.error:
         print(f"error: {res.error}", file=sys.stderr)
-    if live is not None and live.serving:
+    if live is not None and live.serving and res.status == "interrupted":
+        live.close()
+    elif live is not None and live.serving:
         print(f"live: {live.url} serves the final state; Ctrl-C to stop", file=sys.stderr, flush=True)
         live.serve_forever()
     return 1 if res.error else 0

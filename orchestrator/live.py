@@ -108,6 +108,7 @@ class LiveView:
         self._min_gap = 0.0 if rate == 0 else 1.0 / rate
         self._last_sent = -math.inf
         self._server: Any = None
+        self._ctx: Any = None
         self._channels: dict[str, Any] = {}
         self._subscribed: set[str] = set()
         self._all_subscribed = threading.Event()
@@ -140,7 +141,8 @@ class LiveView:
         self._scene = FormationScene(SceneGeometry.of(sc, info.design), trail=self.trail)
         self._events = RunEvents(info)
         self._Cr = np.asarray(sc.leader.C, dtype=float)
-        ctx = foxglove.Context()
+        # the context binds the channels to the server: kept, or the channels close
+        self._ctx = ctx = foxglove.Context()
 
         def channel(topic: str, name: str, data: bytes) -> None:
             schema = foxglove.Schema(name=name, encoding="jsonschema", data=data)

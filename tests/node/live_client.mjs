@@ -11,13 +11,16 @@ import WebSocket from "ws";
 
 const require = createRequire(import.meta.url);
 const { FoxgloveClient } = wsProtocol;
+// the Foxglove SDK (foxglove-sdk 0.30) names the protocol foxglove.sdk.v1; its messages are
+// those of ws-protocol's spec (foxglove.websocket.v1), which this client speaks
+const SDK_SUBPROTOCOL = "foxglove.sdk.v1";
 const foxglove = require("@foxglove/schemas/jsonschema");
 const [url, timeoutText] = process.argv.slice(2);
 const ajv = new Ajv2020({ strict: false, allErrors: true });
 const validateScene = ajv.compile(foxglove.SceneUpdate);
 const validateLog = ajv.compile(foxglove.Log);
 
-const client = new FoxgloveClient({ ws: new WebSocket(url, [FoxgloveClient.SUPPORTED_SUBPROTOCOL]) });
+const client = new FoxgloveClient({ ws: new WebSocket(url, [SDK_SUBPROTOCOL, FoxgloveClient.SUPPORTED_SUBPROTOCOL]) });
 const bySub = new Map(); // subscription id -> channel
 const steps = {}; // topic -> [k, ...] in arrival order
 const problems = [];
