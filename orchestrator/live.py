@@ -3,7 +3,8 @@
 :class:`LiveView` is an observer of the lock-step master. It serves, through the Foxglove
 SDK's WebSocket server (``foxglove-sdk``), the channels the log holds for a viewer:
 ``/formation/scene`` (``foxglove.SceneUpdate``), ``/formation/events`` (``foxglove.Log``),
-``/formation/status``, ``/formation/max_error`` and every ``/agent/<i>/e``, with the log's
+``/formation/status``, ``/formation/errors``, ``/formation/max_error`` and every
+``/agent/<i>/e``, with the log's
 schemas and payloads (:mod:`~bipform.orchestrator.log.foxglove`). Open it in Foxglove with
 "Open connection" -> Foxglove WebSocket -> ``ws://HOST:PORT``.
 
@@ -33,12 +34,15 @@ import numpy as np
 from ..errors import BipformError
 from .log.foxglove import (
     DEFAULT_TRAIL,
+    ERRORS_TOPIC,
     EVENTS_TOPIC,
     SCENE_TOPIC,
     STATUS_TOPIC,
     FormationScene,
     RunEvents,
     SceneGeometry,
+    errors_payload,
+    errors_schema,
     foxglove_schema,
     max_abs_error,
     status_schema,
@@ -141,6 +145,7 @@ class LiveView:
         self._scene = FormationScene(SceneGeometry.of(sc, info.design), trail=self.trail)
         self._events = RunEvents(info)
         self._Cr = np.asarray(sc.leader.C, dtype=float)
+        self._d = np.asarray(info.design.graph.d, dtype=float)
         # the context binds the channels to the server: kept, or the channels close
         self._ctx = ctx = foxglove.Context()
 
@@ -153,6 +158,7 @@ class LiveView:
         channel(SCENE_TOPIC, "foxglove.SceneUpdate", foxglove_schema("foxglove.SceneUpdate"))
         channel(EVENTS_TOPIC, "foxglove.Log", foxglove_schema("foxglove.Log"))
         channel(STATUS_TOPIC, "bipform.RunStatus", _json(status_schema()))
+        channel(ERRORS_TOPIC, "bipform.ErrorNorms", _json(errors_schema()))
         channel(MAX_ERROR_TOPIC, "bipform.MaxFormationError", _json(_schema("max_error")))
         for i in range(1, sc.N + 1):
             channel(f"/agent/{i}/e", "bipform.FormationError", _json(_schema("e")))
@@ -279,6 +285,7 @@ class LiveView:
             worst = max(worst, float(np.max(np.abs(el)))) if el.size else worst
         me: dict[str, Any] = {"k": k, "t": t, "value": worst if math.isfinite(worst) else None}
         out.append((MAX_ERROR_TOPIC, _json(me)))
+        out.append((ERRORS_TOPIC, errors_payload(k, t, rec.e, rec.eta, rec.r, self._d)))
         self._send(out, t_ns)
         self.sent_steps += 1
         self._final = [(topic, payload, t_ns) for topic, payload in out]

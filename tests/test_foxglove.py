@@ -118,6 +118,24 @@ def test_the_scene_draws_the_formation_of_the_reference_simulation(tmp_path, pap
     assert {-1, 1} <= {int(np.sign(lk.weight)) for lk in paper.links}
 
 
+def test_error_norms_are_those_of_the_reference_simulation(tmp_path, paper_output):
+    d = design(paper_output)
+    tr = simulate(paper_output, d, STEPS)
+    path = write_refsim_log(tmp_path / "e.mcap", paper_output, steps=STEPS)
+    with open(path, "rb") as fh:
+        msgs = [
+            (m.sequence, json.loads(m.data))
+            for _, _, m in make_reader(fh).iter_messages(topics=["/formation/errors"])
+        ]
+    assert [s for s, _ in msgs] == list(range(STEPS))
+    e = np.array([m["e"] for _, m in msgs])
+    obs = np.array([m["observer"] for _, m in msgs])
+    np.testing.assert_allclose(e, np.linalg.norm(tr.e, axis=2), rtol=1e-12, atol=0)
+    want = np.linalg.norm(tr.eta - d.graph.d[None, :, None] * tr.r[:, None, :], axis=2)
+    np.testing.assert_allclose(obs, want, rtol=1e-12, atol=1e-300)
+    assert obs[-1].max() < 1e-3 * obs[0].max()  # the observers converge (Theorem 1)
+
+
 def test_non_finite_outputs_skip_the_scene_and_say_so(tmp_path, paper):
     from bipform.orchestrator.log.mcaplog import McapLogger
     from bipform.orchestrator.observers import RunResult, StepRecord
@@ -226,7 +244,7 @@ def test_foxglove_reader_rejects_a_scene_foxglove_could_not_draw(node_project, t
 
 # ------------------------------------------------------------------ live: a real Zenoh run
 
-LIVE_STEPS = 30
+LIVE_STEPS = 60  # the paper example converges (max |e_i| < 1e-6) from step 45
 
 
 @pytest.fixture(scope="module")
@@ -308,7 +326,7 @@ def test_live_client_receives_the_scene_and_errors_of_every_step(live_run, paper
     assert live_run["rc"] == 0, live_run["stderr"]
     assert "serves the final state" in live_run["stderr"]
     N = paper.N
-    assert live_run["subscribed"]["subscribed"] == 3 + 1 + N
+    assert live_run["subscribed"]["subscribed"] == 4 + 1 + N
     assert got["schemas"]["/formation/scene"] == "foxglove.SceneUpdate"
     assert got["schemas"]["/formation/events"] == "foxglove.Log"
     ks = list(range(LIVE_STEPS))
@@ -318,6 +336,7 @@ def test_live_client_receives_the_scene_and_errors_of_every_step(live_run, paper
     for i in range(1, N + 1):
         assert got["steps"][f"/agent/{i}/e"][:LIVE_STEPS] == ks
     assert got["steps"]["/formation/max_error"][:LIVE_STEPS] == ks
+    assert got["steps"]["/formation/errors"][:LIVE_STEPS] == ks
     # after the run: the final state again (a viewer that connects late sees it)
     assert got["final"]["status"] == "ok" and got["final"]["k"] == LIVE_STEPS - 1
     assert got["sceneAfterFinal"] >= 2

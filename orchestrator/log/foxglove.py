@@ -15,6 +15,9 @@ Three channels go into every log (and over ``--live``) beside the numeric signal
 ``/formation/events``    ``foxglove.Log``       the run's events: start, convergence, non-finite
                                                 outputs, agents joined (host, pid), rejected
                                                 messages by reason, the verdict
+``/formation/errors``    ``bipform.ErrorNorms``  one per step k: |e_i(k)|_2 and the observer
+                                                errors |eta_i(k) - d_i r(k)|_2 of every
+                                                follower (for plots, e.g. ``.@log10``)
 ``/formation/status``    ``bipform.RunStatus``  the run's state when it changes: starting,
                                                 running, converged, then ok | error |
                                                 interrupted (for a state-transition panel)
@@ -48,12 +51,15 @@ import numpy as np
 
 from ...agents.control.design import Design
 from ...agents.control.model import Scenario
-from ..observers import RunInfo, RunResult
+from ..observers import RunInfo, RunResult, StepRecord
 
 __all__ = [
     "SCENE_TOPIC",
     "EVENTS_TOPIC",
     "STATUS_TOPIC",
+    "ERRORS_TOPIC",
+    "errors_schema",
+    "errors_payload",
     "VIEW_TOPICS",
     "VIEW_METADATA",
     "FRAME_ID",
@@ -71,7 +77,8 @@ __all__ = [
 SCENE_TOPIC = "/formation/scene"
 EVENTS_TOPIC = "/formation/events"
 STATUS_TOPIC = "/formation/status"
-VIEW_TOPICS = (SCENE_TOPIC, EVENTS_TOPIC, STATUS_TOPIC)
+ERRORS_TOPIC = "/formation/errors"
+VIEW_TOPICS = (SCENE_TOPIC, ERRORS_TOPIC, EVENTS_TOPIC, STATUS_TOPIC)
 #: channel metadata of the view channels (read_log skips their messages)
 VIEW_METADATA = {"bipform.view": "true"}
 FRAME_ID = "formation"
@@ -116,6 +123,41 @@ def status_schema() -> dict[str, Any]:
         },
         "required": ["k", "t", "status", "max_error", "detail"],
     }
+
+
+def errors_schema() -> dict[str, Any]:
+    """The JSON Schema of ``bipform.ErrorNorms`` (messages of ``/formation/errors``)."""
+    norms = {"type": "array", "items": {"type": ["number", "null"]}}
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "bipform.ErrorNorms",
+        "description": "the error norms of step k, follower i at index i-1 (null: not finite)",
+        "type": "object",
+        "properties": {
+            "k": {"type": "integer", "minimum": 0, "description": "step k"},
+            "t": {"type": "number", "description": "k * Ts in seconds"},
+            "e": {**norms, "description": "|e_i(k)|_2, formation error (9)"},
+            "observer": {**norms, "description": "|eta_i(k) - d_i r(k)|_2, observer error"},
+        },
+        "required": ["k", "t", "e", "observer"],
+    }
+
+
+def _norm_text(v: Any) -> str:
+    n = math.hypot(*np.asarray(v, dtype=float).reshape(-1).tolist())
+    return repr(n) if math.isfinite(n) else "null"
+
+
+def errors_payload(
+    k: int, t: float, e: Sequence[Any], eta: Sequence[Any], r: np.ndarray, d: np.ndarray
+) -> bytes:
+    """A ``bipform.ErrorNorms`` message: |e_i|_2 and |eta_i - d_i r|_2 for every follower."""
+    rr = np.asarray(r, dtype=float).reshape(-1)
+    es = ",".join(map(_norm_text, e))
+    obs = ",".join(
+        _norm_text(np.asarray(v, dtype=float).reshape(-1) - di * rr) for v, di in zip(eta, d)
+    )
+    return f'{{"k":{k},"t":{t!r},"e":[{es}],"observer":[{obs}]}}'.encode()
 
 
 def _stamp(t_ns: int) -> dict[str, int]:
@@ -548,6 +590,11 @@ class LogView:
             "foxglove.SceneUpdate", "jsonschema", foxglove_schema("foxglove.SceneUpdate")
         )
         log_sid = w.register_schema("foxglove.Log", "jsonschema", foxglove_schema("foxglove.Log"))
+        errors_sid = w.register_schema(
+            "bipform.ErrorNorms",
+            "jsonschema",
+            json.dumps(errors_schema(), separators=(",", ":")).encode(),
+        )
         status_sid = w.register_schema(
             "bipform.RunStatus",
             "jsonschema",
@@ -555,12 +602,16 @@ class LogView:
         )
         self._ids = {
             SCENE_TOPIC: w.register_channel(SCENE_TOPIC, "json", scene_sid, dict(VIEW_METADATA)),
+            ERRORS_TOPIC: w.register_channel(
+                ERRORS_TOPIC, "json", errors_sid, dict(VIEW_METADATA)
+            ),
             EVENTS_TOPIC: w.register_channel(EVENTS_TOPIC, "json", log_sid, dict(VIEW_METADATA)),
             STATUS_TOPIC: w.register_channel(
                 STATUS_TOPIC, "json", status_sid, dict(VIEW_METADATA)
             ),
         }
         self._seq = {EVENTS_TOPIC: 0, STATUS_TOPIC: 0}
+        self._d = np.asarray(info.design.graph.d, dtype=float)
         self._last_t_ns = 0
         self._add(0, self.events.started())
 
@@ -573,18 +624,18 @@ class LogView:
             n += len(payload)
         return n
 
-    def step(
-        self, k: int, t_ns: int, y_r: np.ndarray, y: Sequence[np.ndarray], e: Sequence[np.ndarray]
-    ) -> int:
-        """Write step k's scene (and any event); returns the payload bytes written."""
+    def step(self, k: int, t_ns: int, y_r: np.ndarray, rec: StepRecord) -> int:
+        """Write step k's scene, error norms (and any event); returns the payload bytes."""
         self._last_t_ns = t_ns
-        n = 0
-        drawn = self.scene.update(k, t_ns, y_r, y)
+        drawn = self.scene.update(k, t_ns, y_r, rec.y)
+        norms = errors_payload(k, k * self.info.Ts, rec.e, rec.eta, rec.r, self._d)
+        ids, payloads = [self._ids[ERRORS_TOPIC]], [norms]
         if drawn:
-            payload = self.scene.payload()
-            self.writer.add_messages([self._ids[SCENE_TOPIC]], [payload], t_ns, t_ns, k)
-            n += len(payload)
-        news = self.events.step(k, max_abs_error(e), drawn=drawn)
+            ids.append(self._ids[SCENE_TOPIC])
+            payloads.append(self.scene.payload())
+        self.writer.add_messages(ids, payloads, t_ns, t_ns, k)
+        n = sum(map(len, payloads))
+        news = self.events.step(k, max_abs_error(rec.e), drawn=drawn)
         return n + (self._add(t_ns, news) if news else 0)
 
     def finish(self, result: RunResult) -> None:

@@ -600,7 +600,7 @@ class McapLogger:
         framing = 31 + (16 if self.message_index else 0)
         self._chunk_bytes += sum(map(len, payloads)) + len(payloads) * framing
         if self._view is not None:
-            self._chunk_bytes += self._view.step(k, t_ns, yr, rec.y, rec.e) + framing
+            self._chunk_bytes += self._view.step(k, t_ns, yr, rec) + 2 * framing
         now = time.monotonic()
         if self._chunk_bytes >= self.chunk_size or (
             self.flush_interval is not None and now - self._last_flush >= self.flush_interval
