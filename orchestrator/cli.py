@@ -28,6 +28,8 @@ typical session:
   bipform run specs/paper_example.toml             co-simulate (FMUs + Zenoh peers) -> runs/*.mcap
   bipform verify runs/paper_example.mcap           prove from the log what the paper promises
   bipform plot runs/paper_example.mcap --out figs  figures like the paper's Figs 4-7
+  bipform foxglove-layout runs/paper_example.mcap -o layout.json   open the log in Foxglove
+  bipform run specs/paper_example.toml --live      watch it live in Foxglove (ws://127.0.0.1:8765)
 
 across hosts (see docs_across_hosts.md):
   bipform router -l tcp/0.0.0.0:7447               a Zenoh router, if peers cannot meet
@@ -287,6 +289,17 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("rest", nargs=argparse.REMAINDER)
     pl = sub.add_parser("plot", help="plot a recorded MCAP log (paper's Figs 4-7)", add_help=False)
     pl.add_argument("rest", nargs=argparse.REMAINDER)
+    fl = sub.add_parser(
+        "foxglove-layout",
+        help="write a Foxglove layout for a log (scene, error plots, status, events)",
+        add_help=False,
+    )
+    fl.add_argument("rest", nargs=argparse.REMAINDER)
+    sp = sub.add_parser(
+        "scene-png", help="draw a log's formation scene (the /formation/scene data) to a PNG",
+        add_help=False,
+    )
+    sp.add_argument("rest", nargs=argparse.REMAINDER)
 
     dm = sub.add_parser(
         "demo",
@@ -309,6 +322,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("plant-host", "bipform.orchestrator.plants.host:plant_host_main"),
         ("verify", "bipform.orchestrator.log.verify:verify_main"),
         ("plot", "bipform.orchestrator.log.plot:plot_main"),
+        ("foxglove-layout", "bipform.orchestrator.log.layout:layout_main"),
+        ("scene-png", "bipform.orchestrator.log.sceneplot:scene_png_main"),
         ("fmus inspect", "bipform.orchestrator.plants.thirdparty:inspect_main"),
     ):
         words = name.split()

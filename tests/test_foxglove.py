@@ -403,3 +403,95 @@ def test_live_options_are_checked():
     with pytest.raises(LiveError, match="live-rate"):
         LiveView(rate=-1)
     assert main(["run", "specs/paper_example.toml", "--live", "x:y", "--transport", "local"]) == 2
+
+
+# ------------------------------------------------------------------------ layout and PNG
+
+
+def _layout_panels(node):
+    if isinstance(node, str):
+        return [node]
+    return _layout_panels(node["first"]) + _layout_panels(node["second"])
+
+
+def test_foxglove_layout_opens_the_views_of_the_log(tmp_path, paper):
+    from bipform.orchestrator.cli import main
+
+    path = write_refsim_log(tmp_path / "s.mcap", paper, steps=STEPS)
+    out = tmp_path / "layout.json"
+    assert main(["foxglove-layout", str(path), "--out", str(out)]) == 0
+    lay = json.loads(out.read_text())
+    panels = _layout_panels(lay["layout"])
+    assert sorted(panels) == sorted(lay["configById"])  # every panel placed, once
+    kinds = {p.split("!")[0] for p in panels}
+    assert kinds == {"3D", "Plot", "StateTransitions", "RosOut", "RawMessages"}
+    cfg = lay["configById"]
+    assert cfg["3D!formation"]["topics"] == {"/formation/scene": {"visible": True}}
+    assert cfg["3D!formation"]["followTf"] == "formation"
+    assert cfg["3D!formation"]["cameraState"]["perspective"] is False  # top view of the plane
+    log = read_log(path)
+    with open(path, "rb") as fh:
+        errs = json.loads(next(m for _, _, m in make_reader(fh).iter_messages(topics=["/formation/errors"])).data)
+    for key, field in (("Plot!errors", "e"), ("Plot!observers", "observer")):
+        paths = [p["value"] for p in cfg[key]["paths"]]
+        assert paths == [f"/formation/errors.{field}[{i}].@log10" for i in range(paper.N)]
+        assert len(errs[field]) == paper.N
+    assert cfg["StateTransitions!status"]["paths"][0]["value"] == "/formation/status.status"
+    assert cfg["RosOut!events"]["topicToRender"] in log.views
+    assert cfg["RawMessages!errors"]["topicPath"] in log.views
+    # the camera looks at the region the outputs visit
+    ys = np.concatenate([log.agent(i, "y")[:, :2] for i in range(1, paper.N + 1)])
+    centre = cfg["3D!formation"]["cameraState"]["targetOffset"]
+    assert ys.min(axis=0)[0] <= centre[0] <= ys.max(axis=0)[0]
+
+
+def test_foxglove_layout_errors(tmp_path, paper, capsys):
+    from bipform.orchestrator.cli import main
+    from bipform.orchestrator.log.mcaplog import McapLogger
+    from bipform.orchestrator.observers import RunResult
+
+    assert main(["foxglove-layout", str(tmp_path / "missing.mcap")]) == 2
+    assert "missing.mcap" in capsys.readouterr().err
+    d = design(paper)
+    recs = records_from_trajectory(paper, d, simulate(paper, d, 3))
+    path = tmp_path / "plain.mcap"
+    with McapLogger(path, views=False) as lg:
+        lg.start(refsim_run_info(paper, d, steps=3))
+        for rec in recs:
+            lg.step_complete(rec.k, rec)
+        lg.finish(RunResult("ok", 3))
+    assert read_log(path).views == {}
+    assert main(["foxglove-layout", str(path)]) == 1
+    assert "no /formation/scene" in capsys.readouterr().err
+
+
+def test_scene_png_draws_every_primitive_of_the_scene(tmp_path, paper):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from bipform.orchestrator.log.sceneplot import draw_scene, read_scenes, scene_png
+    from matplotlib.text import Annotation
+
+    path = write_refsim_log(tmp_path / "s.mcap", paper, steps=STEPS)
+    scenes = read_scenes(path)
+    assert sorted(scenes) == list(range(STEPS))
+    scene = scenes[10]
+    fig, ax = plt.subplots()
+    draw_scene(ax, scene)
+    ents = scene["entities"]
+    n_lines = sum(1 for e in ents for ln in e["lines"] if ln["type"] in (0, 1))
+    n_markers = sum(len(e["spheres"]) + len(e["cubes"]) for e in ents)
+    n_links = sum(len(ln["points"]) // 2 for e in ents for ln in e["lines"] if ln["type"] == 2)
+    n_texts = sum(len(e["texts"]) for e in ents)
+    assert len(ax.lines) == n_lines + n_markers
+    notes = [c for c in ax.get_children() if isinstance(c, Annotation)]
+    assert len(notes) == n_links + n_texts == len(paper.links) + paper.N + 2
+    # the markers sit where the scene puts them
+    v1 = next(e for e in ents if e["id"] == "vehicle/1")["spheres"][0]["pose"]["position"]
+    assert any(np.allclose(ln.get_xydata(), [[v1["x"], v1["y"]]]) for ln in ax.lines)
+    plt.close(fig)
+    png = scene_png(path, tmp_path / "run.png", steps=[0, 10, STEPS - 1])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="no scene at step"):
+        scene_png(path, tmp_path / "x.png", steps=[STEPS + 5])
