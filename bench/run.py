@@ -11,7 +11,12 @@ Rows (same scenarios, same steps):
    ``bare_signed`` the same loop with every step message signed and checked by the runtime's
                 encoders and checkers (still no law, FMUs or log): the floor of an
                 authenticated lock-step;
-5. ``full``     ``bipform run`` over Zenoh with FMUs and MCAP logging.
+5. ``full``     ``bipform run`` over Zenoh with FMUs and MCAP logging (the Foxglove view
+                channels included: scene, error norms, events, status);
+   ``full_noview`` the same, the log without the view channels (``views=False``);
+   ``full_live`` ``full`` plus ``--live`` at its default rate (30 steps/s) with a Foxglove
+                WebSocket client subscribed to every channel (tests/node/live_client.mjs,
+                when node and tests/node/node_modules are there; else no client);
 
 Each (row, scenario) runs in a fresh subprocess (so peak RSS is its own), ``--repeat`` times,
 the repetitions interleaved across the rows; the table gives medians.
@@ -32,7 +37,17 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ROWS = ("refsim", "local", "libcosim", "bare", "bare_signed", "full", "full_nolog")
+ROWS = (
+    "refsim",
+    "local",
+    "libcosim",
+    "bare",
+    "bare_signed",
+    "full",
+    "full_nolog",
+    "full_noview",
+    "full_live",
+)
 
 
 def _scenario(name: str):
@@ -72,7 +87,7 @@ def measure(row: str, scen: str, steps: int) -> dict:
         t0 = time.perf_counter()
         simulate(sc, d, steps)
         dt = time.perf_counter() - t0
-    elif row in ("local", "full", "full_nolog"):
+    elif row in ("local", "full", "full_nolog", "full_noview", "full_live"):
         from bipform.orchestrator.master import build_plants, run
 
         fmu_dir = Path(tempfile.gettempdir()) / "bipform-bench-fmus" / scen
@@ -83,15 +98,25 @@ def measure(row: str, scen: str, steps: int) -> dict:
             from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
 
             transport = ZenohTransport(agents_per_process=_agents_per_process(N))
-            if row == "full":
+            if row in ("full", "full_noview", "full_live"):
                 from bipform.orchestrator.log.mcaplog import McapLogger
 
                 log = Path(tempfile.mkdtemp()) / "bench.mcap"
-                observers.append(McapLogger(str(log), threaded=True))
+                views = row != "full_noview"
+                observers.append(McapLogger(str(log), threaded=True, views=views))
+            if row == "full_live":
+                live, client = _live_with_client()
+                observers.append(live)
         # the master's rate counts only the step loop (not start-up)
         res = run(
             sc, steps=steps, participants=parts, transport=transport, observers=observers, design=d
         )
+        if row == "full_live":
+            live.close()
+            if client is not None:
+                client.wait(timeout=60)
+            out["live_client"] = client is not None
+            out["live_sent_steps"] = live.sent_steps
         if res.status != "ok":
             raise RuntimeError(res.error)
         dt = steps / res.steps_per_second
@@ -143,6 +168,49 @@ def measure(row: str, scen: str, steps: int) -> dict:
     out["steps_per_s"] = steps / dt
     out["us_per_agent_step"] = dt / (steps * N) * 1e6
     return out
+
+
+def _live_with_client():
+    """A LiveView on a free port at the default rate and, when Node and tests/node's modules
+    are there, a Foxglove WebSocket client that subscribes to every channel before step 0."""
+    import shutil
+
+    from bipform.orchestrator.live import LiveView
+    from bipform.orchestrator.transports.zenoh_transport import free_port
+
+    node_dir = ROOT / "tests" / "node"
+    node = shutil.which("node")
+    port = free_port()
+    have_client = node is not None and (node_dir / "node_modules").is_dir()
+    live = LiveView("127.0.0.1", port, wait=120.0 if have_client else 0.0)
+    client = None
+    if have_client:
+        import threading
+
+        def connect() -> None:
+            nonlocal client
+            for _ in range(600):  # until the server is up (it starts with the run)
+                time.sleep(0.1)
+                if live.serving:
+                    break
+            client = subprocess.Popen(
+                [node, str(node_dir / "live_client.mjs"), f"ws://127.0.0.1:{port}", "600"],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+
+        th = threading.Thread(target=connect, daemon=True)
+        th.start()
+
+        class _Joined:
+            def wait(self, timeout: float) -> None:
+                th.join(timeout)
+                if client is not None:
+                    client.kill()
+                    client.wait(timeout)
+
+        return live, _Joined()
+    return live, None
 
 
 def _child(row: str, scen: str, steps: int) -> dict:
@@ -257,6 +325,17 @@ def _print_table(table: list[dict]) -> None:
             parts.append(
                 "MCAP logging adds "
                 f"{100 * (nolog['steps_per_s'] / full['steps_per_s'] - 1):.1f} % per step"
+            )
+        noview, live = by.get((scen, "full_noview")), by.get((scen, "full_live"))
+        if full and noview and "error" not in full and "error" not in noview:
+            parts.append(
+                "the Foxglove view channels add "
+                f"{100 * (noview['steps_per_s'] / full['steps_per_s'] - 1):.1f} % per step"
+            )
+        if full and live and "error" not in full and "error" not in live:
+            parts.append(
+                "--live adds "
+                f"{100 * (full['steps_per_s'] / live['steps_per_s'] - 1):.1f} % per step"
             )
         if parts:
             print(f"  {scen}: " + "; ".join(parts))

@@ -271,7 +271,7 @@ def _color(rgba: Sequence[float]) -> dict[str, float]:
 _IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 _ORIGIN = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": _IDENTITY}
 _MARK = re.compile(r'"@@(\w+)@@"')
-_POINT = '{"x":%.7g,"y":%.7g,"z":%.7g}'  # 7 digits: a view, not the record
+_POINT = '{"x":%r,"y":%r,"z":%r}'  # repr: what json.dumps writes for a float
 
 
 def _slot(name: str) -> str:
@@ -333,7 +333,7 @@ class FormationScene:
 
     Call :meth:`update` with every step's outputs (it extends the trails), then
     :meth:`payload` for the scene of the last update. The JSON text is a template made at
-    construction with a slot per point (``{"x":..,"y":..,"z":..}``, 7 significant digits),
+    construction with a slot per point (``{"x":..,"y":..,"z":..}``, the floats' repr as json.dumps writes them),
     per trail and for the timestamp: an update formats N + 2 + N points, a payload joins
     the trails' kept texts (so a live view that sends only some steps pays little for the
     others).
