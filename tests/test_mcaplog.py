@@ -53,7 +53,8 @@ def state_log(tmp_path_factory, paper):
 @pytest.fixture(scope="module")
 def output_log(tmp_path_factory, paper_output):
     path = tmp_path_factory.mktemp("logs") / "output.mcap"
-    return write_refsim_log(path, paper_output, steps=STEPS)
+    # the signal channels alone (the Foxglove view channels: test_foxglove.py)
+    return write_refsim_log(path, paper_output, steps=STEPS, views=False)
 
 
 def test_every_step_of_every_channel_is_read_back(state_log, output_log):
@@ -500,7 +501,7 @@ class _Pipe(io.RawIOBase):
 def test_a_log_reads_with_the_mcap_readers_via_summary_and_as_a_stream(
     tmp_path, paper_output, options
 ):
-    path = write_refsim_log(tmp_path / "s.mcap", paper_output, steps=STEPS, **options)
+    path = write_refsim_log(tmp_path / "s.mcap", paper_output, steps=STEPS, views=False, **options)
     data = path.read_bytes()
     n_topics = len(expected_topics(6, "output"))
     with open(path, "rb") as fh:
@@ -572,7 +573,12 @@ def test_a_log_reads_with_the_mcap_readers_via_summary_and_as_a_stream(
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
 def test_message_indexes_point_at_their_messages(tmp_path, paper, compression):
     path = write_refsim_log(
-        tmp_path / "i.mcap", paper, steps=STEPS, compression=compression, chunk_size=20_000
+        tmp_path / "i.mcap",
+        paper,
+        steps=STEPS,
+        compression=compression,
+        chunk_size=20_000,
+        views=False,
     )
     data = path.read_bytes()
     with open(path, "rb") as fh:
@@ -615,7 +621,9 @@ def test_message_indexes_point_at_their_messages(tmp_path, paper, compression):
 
 
 def test_a_cut_file_keeps_exactly_the_complete_chunks(tmp_path, paper):
-    path = write_refsim_log(tmp_path / "c.mcap", paper, steps=STEPS, chunk_size=20_000)
+    path = write_refsim_log(
+        tmp_path / "c.mcap", paper, steps=STEPS, chunk_size=20_000, views=False
+    )
     with open(path, "rb") as fh:
         chunks = make_reader(fh).get_summary().chunk_indexes
     Ts_ns = 10**8
@@ -694,7 +702,7 @@ def test_every_payload_is_the_json_the_format_defines(
     edit(9, y=odd + recs[9].y[2:], u=[np.array([-0.0, 5e-324])] + recs[9].u[1:])
     edit(10, x=[v[::-1] for v in recs[10].x])  # views with a negative stride
     path = tmp_path / "p.mcap"
-    with McapLogger(path, threaded=threaded) as lg:
+    with McapLogger(path, threaded=threaded, views=False) as lg:
         lg.start(refsim_run_info(paper_output, d, steps=K))
         for rec in recs:
             lg.step_complete(rec.k, rec)

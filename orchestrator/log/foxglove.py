@@ -613,7 +613,8 @@ class LogView:
         self._seq = {EVENTS_TOPIC: 0, STATUS_TOPIC: 0}
         self._d = np.asarray(info.design.graph.d, dtype=float)
         self._last_t_ns = 0
-        self._add(0, self.events.started())
+        # the start's messages go with step 0 (the first chunk still ends at a step)
+        self._starting: list[tuple[str, bytes]] | None = self.events.started()
 
     def _add(self, t_ns: int, messages: list[tuple[str, bytes]]) -> int:
         n = 0
@@ -627,6 +628,10 @@ class LogView:
     def step(self, k: int, t_ns: int, y_r: np.ndarray, rec: StepRecord) -> int:
         """Write step k's scene, error norms (and any event); returns the payload bytes."""
         self._last_t_ns = t_ns
+        n = 0
+        if self._starting is not None:
+            n += self._add(0, self._starting)
+            self._starting = None
         drawn = self.scene.update(k, t_ns, y_r, rec.y)
         norms = errors_payload(k, k * self.info.Ts, rec.e, rec.eta, rec.r, self._d)
         ids, payloads = [self._ids[ERRORS_TOPIC]], [norms]
@@ -634,10 +639,13 @@ class LogView:
             ids.append(self._ids[SCENE_TOPIC])
             payloads.append(self.scene.payload())
         self.writer.add_messages(ids, payloads, t_ns, t_ns, k)
-        n = sum(map(len, payloads))
+        n += sum(map(len, payloads))
         news = self.events.step(k, max_abs_error(rec.e), drawn=drawn)
         return n + (self._add(t_ns, news) if news else 0)
 
     def finish(self, result: RunResult) -> None:
         """The run's closing events and status, at the last step's time."""
+        if self._starting is not None:
+            self._add(0, self._starting)
+            self._starting = None
         self._add(self._last_t_ns, self.events.finished(result))
