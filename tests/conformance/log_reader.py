@@ -113,6 +113,7 @@ def read(path: str | Path, *, check_format: bool = True) -> Log:
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     rows: dict[int, dict[str, list[Any]]] = {}
+    views: set[int] = set()
     for rec in records:
         if isinstance(rec, Header):
             header = {"profile": rec.profile, "library": rec.library}
@@ -120,10 +121,14 @@ def read(path: str | Path, *, check_format: bool = True) -> Log:
             schemas.setdefault(rec.id, rec)
         elif isinstance(rec, Channel):
             channels.setdefault(rec.id, rec)
+            if rec.metadata.get("bipform.view") == "true":  # section 2.1: not a signal
+                views.add(rec.id)
         elif isinstance(rec, Metadata):
             metadata[rec.name] = dict(rec.metadata)  # the last record of a name wins
         elif isinstance(rec, Attachment):
             attachments[rec.name] = (rec.media_type, bytes(rec.data))
+        elif isinstance(rec, Message) and rec.channel_id in views:
+            continue
         elif isinstance(rec, Message):
             row = rows.setdefault(
                 rec.channel_id,
@@ -154,6 +159,8 @@ def read(path: str | Path, *, check_format: bool = True) -> Log:
 
     out: dict[str, ChannelLog] = {}
     for cid, ch in channels.items():
+        if cid in views:
+            continue
         row = rows.get(cid) or {n: [] for n in ("k", "seq", "lt", "pt", "v", "norm", "raw")}
         size_text = ch.metadata.get("size", "")
         size = int(size_text) if size_text.isdigit() else 0
