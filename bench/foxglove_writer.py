@@ -124,7 +124,10 @@ def main(argv: list[str] | None = None) -> int:
     print("| writer | us / step (median) | runs | file bytes | sequence = k | publish = log |")
     print("|---|---|---|---|---|---|")
     med = {}
-    for name, file in (("bipform McapWriter", "ours.mcap"), ("foxglove-sdk MCAPWriter", "sdk.mcap")):
+    for name, file in (
+        ("bipform McapWriter", "ours.mcap"),
+        ("foxglove-sdk MCAPWriter", "sdk.mcap"),
+    ):
         med[name] = statistics.median(runs[name]) * 1e6
         kept = _format_kept(tmp / file, Ts_ns)
         print(

@@ -296,7 +296,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     fl.add_argument("rest", nargs=argparse.REMAINDER)
     sp = sub.add_parser(
-        "scene-png", help="draw a log's formation scene (the /formation/scene data) to a PNG",
+        "scene-png",
+        help="draw a log's formation scene (the /formation/scene data) to a PNG",
         add_help=False,
     )
     sp.add_argument("rest", nargs=argparse.REMAINDER)
@@ -675,7 +676,9 @@ def _run(args: argparse.Namespace) -> int:
     if live is not None and live.serving and res.status == "interrupted":
         live.close()
     elif live is not None and live.serving:
-        print(f"live: {live.url} serves the final state; Ctrl-C to stop", file=sys.stderr, flush=True)
+        print(
+            f"live: {live.url} serves the final state; Ctrl-C to stop", file=sys.stderr, flush=True
+        )
         live.serve_forever()
     return 1 if res.error else 0
 

@@ -139,7 +139,9 @@ class LiveView:
         try:
             import foxglove
         except ImportError as exc:
-            raise LiveError(f"--live needs the Foxglove SDK (pip install foxglove-sdk): {exc}")
+            raise LiveError(
+                f"--live needs the Foxglove SDK (pip install foxglove-sdk): {exc}"
+            ) from None
         self._info = info
         sc = info.scenario
         self._scene = FormationScene(SceneGeometry.of(sc, info.design), trail=self.trail)

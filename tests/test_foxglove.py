@@ -76,9 +76,19 @@ def test_the_scene_draws_the_formation_of_the_reference_simulation(tmp_path, pap
         ents = {e["id"]: e for e in sc["entities"]}
         yr = Cr @ tr.r[k]
         assert all(e["frame_id"] == "formation" for e in ents.values())
-        assert all(e["timestamp"] == {"sec": k // 10, "nsec": (k % 10) * 100_000_000} for e in ents.values())
-        np.testing.assert_allclose(_xyz(ents["leader"]["cubes"][0]["pose"]["position"])[:2], yr, rtol=1e-6, atol=1e-9)
-        np.testing.assert_allclose(_xyz(ents["leader/mirror"]["cubes"][0]["pose"]["position"])[:2], -yr, rtol=1e-6, atol=1e-9)
+        assert all(
+            e["timestamp"] == {"sec": k // 10, "nsec": (k % 10) * 100_000_000}
+            for e in ents.values()
+        )
+        np.testing.assert_allclose(
+            _xyz(ents["leader"]["cubes"][0]["pose"]["position"])[:2], yr, rtol=1e-6, atol=1e-9
+        )
+        np.testing.assert_allclose(
+            _xyz(ents["leader/mirror"]["cubes"][0]["pose"]["position"])[:2],
+            -yr,
+            rtol=1e-6,
+            atol=1e-9,
+        )
         pos = {}
         for i in range(1, paper.N + 1):
             v = ents[f"vehicle/{i}"]
@@ -99,7 +109,8 @@ def test_the_scene_draws_the_formation_of_the_reference_simulation(tmp_path, pap
             assert loop["type"] == 1  # LINE_LOOP
             got = sorted(tuple(np.round(_xyz(q)[:2], 5)) for q in loop["points"])
             want = sorted(
-                tuple(np.round(sign * yr + np.asarray(paper.followers[i - 1].delta), 5)) for i in members
+                tuple(np.round(sign * yr + np.asarray(paper.followers[i - 1].delta), 5))
+                for i in members
             )
             assert got == want
         segs = {1: [], -1: []}
@@ -157,7 +168,10 @@ def test_non_finite_outputs_skip_the_scene_and_say_so(tmp_path, paper):
             json.loads(m.data)
             for _, _, m in make_reader(fh).iter_messages(topics=["/formation/events"])
         ]
-    assert any(e["level"] == 3 and e["message"].startswith("step 3: an output is not finite") for e in events)
+    assert any(
+        e["level"] == 3 and e["message"].startswith("step 3: an output is not finite")
+        for e in events
+    )
     assert math.isnan(log.agent(1, "y")[3, 0])  # the record itself is untouched
 
 
@@ -215,7 +229,9 @@ def _assert_valid(node, path, steps):
     return out
 
 
-def test_foxglove_reader_validates_every_message_of_a_law_50_log(node_project, tmp_path, paper_output):
+def test_foxglove_reader_validates_every_message_of_a_law_50_log(
+    node_project, tmp_path, paper_output
+):
     path = write_refsim_log(tmp_path / "out.mcap", paper_output, steps=STEPS)
     out = _assert_valid(node_project, path, STEPS)
     assert out["topics"]["/agent/1/xhat"]["count"] == STEPS
@@ -431,7 +447,9 @@ def test_foxglove_layout_opens_the_views_of_the_log(tmp_path, paper):
     assert cfg["3D!formation"]["cameraState"]["perspective"] is False  # top view of the plane
     log = read_log(path)
     with open(path, "rb") as fh:
-        errs = json.loads(next(m for _, _, m in make_reader(fh).iter_messages(topics=["/formation/errors"])).data)
+        errs = json.loads(
+            next(m for _, _, m in make_reader(fh).iter_messages(topics=["/formation/errors"])).data
+        )
     for key, field in (("Plot!errors", "e"), ("Plot!observers", "observer")):
         paths = [p["value"] for p in cfg[key]["paths"]]
         assert paths == [f"/formation/errors.{field}[{i}].@log10" for i in range(paper.N)]

@@ -621,9 +621,7 @@ def test_message_indexes_point_at_their_messages(tmp_path, paper, compression):
 
 
 def test_a_cut_file_keeps_exactly_the_complete_chunks(tmp_path, paper):
-    path = write_refsim_log(
-        tmp_path / "c.mcap", paper, steps=STEPS, chunk_size=20_000, views=False
-    )
+    path = write_refsim_log(tmp_path / "c.mcap", paper, steps=STEPS, chunk_size=20_000, views=False)
     with open(path, "rb") as fh:
         chunks = make_reader(fh).get_summary().chunk_indexes
     Ts_ns = 10**8

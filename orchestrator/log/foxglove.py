@@ -333,8 +333,9 @@ class FormationScene:
 
     Call :meth:`update` with every step's outputs (it extends the trails), then
     :meth:`payload` for the scene of the last update. The JSON text is a template made at
-    construction with a slot per point (``{"x":..,"y":..,"z":..}``, the floats' repr as json.dumps writes them),
-    per trail and for the timestamp: an update formats N + 2 + N points, a payload joins
+    construction with a slot per point (``{"x":..,"y":..,"z":..}``, each float's repr, as
+    json.dumps writes it), per trail and for the timestamp: an update formats N + 2 + N
+    points, a payload joins
     the trails' kept texts (so a live view that sends only some steps pays little for the
     others).
 
@@ -432,7 +433,8 @@ class FormationScene:
             trail.append(text)
             sign = float(g.d[i - 1])
             pts[f"G{i}"] = _POINT % (sign * r[0] + dl[0], sign * r[1] + dl[1], sign * r[2] + dl[2])
-        pts["TS"] = '{"sec":%d,"nsec":%d}' % divmod(t_ns, 1_000_000_000)
+        sec, nsec = divmod(t_ns, 1_000_000_000)
+        pts["TS"] = f'{{"sec":{sec},"nsec":{nsec}}}'
         self._k, self._t_ns = k, t_ns
         return True
 
@@ -602,13 +604,9 @@ class LogView:
         )
         self._ids = {
             SCENE_TOPIC: w.register_channel(SCENE_TOPIC, "json", scene_sid, dict(VIEW_METADATA)),
-            ERRORS_TOPIC: w.register_channel(
-                ERRORS_TOPIC, "json", errors_sid, dict(VIEW_METADATA)
-            ),
+            ERRORS_TOPIC: w.register_channel(ERRORS_TOPIC, "json", errors_sid, dict(VIEW_METADATA)),
             EVENTS_TOPIC: w.register_channel(EVENTS_TOPIC, "json", log_sid, dict(VIEW_METADATA)),
-            STATUS_TOPIC: w.register_channel(
-                STATUS_TOPIC, "json", status_sid, dict(VIEW_METADATA)
-            ),
+            STATUS_TOPIC: w.register_channel(STATUS_TOPIC, "json", status_sid, dict(VIEW_METADATA)),
         }
         self._seq = {EVENTS_TOPIC: 0, STATUS_TOPIC: 0}
         self._d = np.asarray(info.design.graph.d, dtype=float)

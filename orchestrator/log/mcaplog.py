@@ -1137,11 +1137,11 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
                     rec.name, rec.media_type, bytes(rec.data), rec.log_time, rec.create_time
                 )
             elif isinstance(rec, Message) and rec.channel_id in view_ids:
-                ch = channels[rec.channel_id]
-                views[ch.topic] = views.get(ch.topic, 0) + 1
+                view = channels[rec.channel_id].topic
+                views[view] = views.get(view, 0) + 1
                 if rec.log_time < last_time and order_ok:
                     order_ok = False
-                    first_disorder = f"{ch.topic} seq {rec.sequence}: log time {rec.log_time} ns"
+                    first_disorder = f"{view} seq {rec.sequence}: log time {rec.log_time} ns"
                 last_time = max(last_time, rec.log_time)
             elif isinstance(rec, Message):
                 message_count += 1

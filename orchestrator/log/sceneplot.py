@@ -159,9 +159,7 @@ def scene_png(
         ts = scenes[k]["entities"][0]["timestamp"]
         ax.set_title(f"k = {k}  (t = {ts['sec'] + ts['nsec'] * 1e-9:g} s)", fontsize=9)
     ek, e, obs = _read_errors(path)
-    for row, (vals, name) in enumerate(
-        ((e, "|e_i(k)|"), (obs, "|eta_i(k) - d_i r(k)|"))
-    ):
+    for row, (vals, name) in enumerate(((e, "|e_i(k)|"), (obs, "|eta_i(k) - d_i r(k)|"))):
         ax = fig.add_subplot(grid[row, n])
         if vals.size:
             ax.semilogy(ek, np.where(vals > 0, vals, np.nan))
@@ -194,7 +192,9 @@ def scene_png_main(argv: Sequence[str] | None = None) -> int:
     try:
         steps = [int(s) for s in args.steps.split(",")] if args.steps else None
     except ValueError:
-        print(f"error: --steps: expected integers like 0,10,149, got {args.steps!r}", file=sys.stderr)
+        print(
+            f"error: --steps: expected integers like 0,10,149, got {args.steps!r}", file=sys.stderr
+        )
         return 2
     try:
         out = scene_png(args.log, args.out, steps=steps)
