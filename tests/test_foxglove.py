@@ -193,13 +193,16 @@ def node_project():
     if node is None or npm is None:
         pytest.skip("node and npm are not installed: the Foxglove reader/schema tests need them")
     if not (NODE_DIR / "node_modules" / ".package-lock.json").exists():
-        proc = subprocess.run(
-            [npm, "ci", "--no-audit", "--no-fund", "--prefer-offline"],
-            cwd=NODE_DIR,
-            capture_output=True,
-            text=True,
-            timeout=900,
-        )
+        for _ in range(2):  # a fresh machine: one retry for a flaky registry
+            proc = subprocess.run(
+                [npm, "ci", "--no-audit", "--no-fund", "--prefer-offline"],
+                cwd=NODE_DIR,
+                capture_output=True,
+                text=True,
+                timeout=900,
+            )
+            if proc.returncode == 0:
+                break
         assert proc.returncode == 0, f"npm ci in {NODE_DIR} failed:\n{proc.stdout}\n{proc.stderr}"
     return node
 
