@@ -289,18 +289,16 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("rest", nargs=argparse.REMAINDER)
     pl = sub.add_parser("plot", help="plot a recorded MCAP log (paper's Figs 4-7)", add_help=False)
     pl.add_argument("rest", nargs=argparse.REMAINDER)
-    fl = sub.add_parser(
-        "foxglove-layout",
-        help="write a Foxglove layout for a log (scene, error plots, status, events)",
-        add_help=False,
-    )
-    fl.add_argument("rest", nargs=argparse.REMAINDER)
-    sp = sub.add_parser(
-        "scene-png",
-        help="draw a log's formation scene (the /formation/scene data) to a PNG",
-        add_help=False,
-    )
-    sp.add_argument("rest", nargs=argparse.REMAINDER)
+    for name, text in (
+        (
+            "foxglove-layout",
+            "write a Foxglove layout for a log (scene, error plots, status, events)",
+        ),
+        ("scene-png", "draw a log's formation scene (the /formation/scene data) to a PNG"),
+    ):
+        sub.add_parser(name, help=text, add_help=False).add_argument(
+            "rest", nargs=argparse.REMAINDER
+        )
 
     dm = sub.add_parser(
         "demo",

@@ -101,16 +101,28 @@ def foxglove_schema(name: str) -> bytes:
     return resources.files(__package__).joinpath(f"schemas/{name}.json").read_bytes()
 
 
-def status_schema() -> dict[str, Any]:
-    """The JSON Schema of ``bipform.RunStatus`` (messages of ``/formation/status``)."""
+def _step_schema(title: str, description: str, fields: dict[str, Any]) -> dict[str, Any]:
+    """A JSON Schema (draft 2020-12) of a message ``{"k", "t", **fields}``, all required."""
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": "bipform.RunStatus",
-        "description": "the run's state from step k on (written when it changes)",
+        "title": title,
+        "description": description,
         "type": "object",
         "properties": {
             "k": {"type": "integer", "minimum": 0, "description": "step k"},
             "t": {"type": "number", "description": "k * Ts in seconds"},
+            **fields,
+        },
+        "required": ["k", "t", *fields],
+    }
+
+
+def status_schema() -> dict[str, Any]:
+    """The JSON Schema of ``bipform.RunStatus`` (messages of ``/formation/status``)."""
+    return _step_schema(
+        "bipform.RunStatus",
+        "the run's state from step k on (written when it changes)",
+        {
             "status": {
                 "enum": ["starting", "running", "converged", "ok", "error", "interrupted"],
                 "description": "run state",
@@ -121,26 +133,20 @@ def status_schema() -> dict[str, Any]:
             },
             "detail": {"type": "string"},
         },
-        "required": ["k", "t", "status", "max_error", "detail"],
-    }
+    )
 
 
 def errors_schema() -> dict[str, Any]:
     """The JSON Schema of ``bipform.ErrorNorms`` (messages of ``/formation/errors``)."""
     norms = {"type": "array", "items": {"type": ["number", "null"]}}
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": "bipform.ErrorNorms",
-        "description": "the error norms of step k, follower i at index i-1 (null: not finite)",
-        "type": "object",
-        "properties": {
-            "k": {"type": "integer", "minimum": 0, "description": "step k"},
-            "t": {"type": "number", "description": "k * Ts in seconds"},
+    return _step_schema(
+        "bipform.ErrorNorms",
+        "the error norms of step k, follower i at index i-1 (null: not finite)",
+        {
             "e": {**norms, "description": "|e_i(k)|_2, formation error (9)"},
             "observer": {**norms, "description": "|eta_i(k) - d_i r(k)|_2, observer error"},
         },
-        "required": ["k", "t", "e", "observer"],
-    }
+    )
 
 
 def _norm_text(v: Any) -> str:

@@ -75,24 +75,20 @@ def foxglove_layout(log: LogData) -> dict[str, Any]:
         ch = log.channels.get(f"/agent/{i}/e")
         names[i] = ch.metadata.get("name", f"agent {i}") if ch is not None else f"agent {i}"
     centre, half = _view_extent(log)
-    errs = [
-        {
-            "value": f"{ERRORS_TOPIC}.e[{i - 1}].@log10",
-            "enabled": True,
-            "timestampMethod": "receiveTime",
-            "label": f"log10 |e_{i}| {names[i]}",
-        }
-        for i in names
-    ]
-    obs = [
-        {
-            "value": f"{ERRORS_TOPIC}.observer[{i - 1}].@log10",
-            "enabled": True,
-            "timestampMethod": "receiveTime",
-            "label": f"log10 |eta_{i} - d_{i} r| {names[i]}",
-        }
-        for i in names
-    ]
+
+    def log10_paths(field: str, what: str) -> list[dict[str, Any]]:
+        return [
+            {
+                "value": f"{ERRORS_TOPIC}.{field}[{i - 1}].@log10",
+                "enabled": True,
+                "timestampMethod": "receiveTime",
+                "label": f"log10 |{what.format(i=i)}| {names[i]}",
+            }
+            for i in names
+        ]
+
+    errs = log10_paths("e", "e_{i}")
+    obs = log10_paths("observer", "eta_{i} - d_{i} r")
     config: dict[str, Any] = {
         "3D!formation": {
             "followTf": FRAME_ID,
