@@ -45,6 +45,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
+from itertools import chain
+from operator import itemgetter
 from typing import Any
 
 import numpy as np
@@ -149,9 +151,16 @@ def errors_schema() -> dict[str, Any]:
     )
 
 
-def _norm_text(v: Any) -> str:
-    n = math.hypot(*np.asarray(v, dtype=float).reshape(-1).tolist())
-    return repr(n) if math.isfinite(n) else "null"
+def _norm_texts(rows: Sequence[Any]) -> str:
+    """The 2-norms of the rows as JSON numbers, comma-separated (null if not finite)."""
+    try:
+        m = np.asarray(rows, dtype=float)
+        norms = np.sqrt(np.einsum("ij,ij->i", m, m)).tolist() if m.ndim == 2 else None
+    except ValueError:  # rows of different lengths
+        norms = None
+    if norms is None:
+        norms = [math.hypot(*np.asarray(v, dtype=float).reshape(-1).tolist()) for v in rows]
+    return ",".join(repr(n) if math.isfinite(n) else "null" for n in norms)
 
 
 def errors_payload(
@@ -159,11 +168,11 @@ def errors_payload(
 ) -> bytes:
     """A ``bipform.ErrorNorms`` message: |e_i|_2 and |eta_i - d_i r|_2 for every follower."""
     rr = np.asarray(r, dtype=float).reshape(-1)
-    es = ",".join(map(_norm_text, e))
-    obs = ",".join(
-        _norm_text(np.asarray(v, dtype=float).reshape(-1) - di * rr) for v, di in zip(eta, d)
-    )
-    return f'{{"k":{k},"t":{t!r},"e":[{es}],"observer":[{obs}]}}'.encode()
+    try:
+        obs: Sequence[Any] = np.asarray(eta, dtype=float) - np.outer(d, rr)
+    except ValueError:  # an eta of another size: compared as given
+        obs = [np.asarray(v, dtype=float).reshape(-1) - di * rr for v, di in zip(eta, d)]
+    return f'{{"k":{k},"t":{t!r},"e":[{_norm_texts(e)}],"observer":[{_norm_texts(obs)}]}}'.encode()
 
 
 def _stamp(t_ns: int) -> dict[str, int]:
@@ -259,14 +268,15 @@ class SceneGeometry:
         return out
 
 
-def _plane(v: np.ndarray) -> tuple[float, float, float]:
+def _plane(v: Any) -> tuple[float, float, float]:
     """An output vector as a point of the scene: (v1, v2, v3), missing coordinates 0."""
-    a = np.asarray(v, dtype=float).reshape(-1)
-    return (
-        float(a[0]) if a.size > 0 else 0.0,
-        float(a[1]) if a.size > 1 else 0.0,
-        float(a[2]) if a.size > 2 else 0.0,
-    )
+    a = v.tolist() if type(v) is np.ndarray and v.ndim == 1 else np.ravel(v).tolist()
+    n = len(a)
+    if n >= 3:
+        return (float(a[0]), float(a[1]), float(a[2]))
+    if n == 2:
+        return (float(a[0]), float(a[1]), 0.0)
+    return (float(a[0]), 0.0, 0.0) if n else (0.0, 0.0, 0.0)
 
 
 def _color(rgba: Sequence[float]) -> dict[str, float]:
@@ -356,8 +366,12 @@ class FormationScene:
             raise ValueError(f"scene trail: expected at least 1 step, got {trail}")
         self.geometry = g = geometry
         self.trail = int(trail)
+        # per vehicle: the trail's point texts, and the outputs not yet formatted
         self._trails: list[deque[str]] = [deque(maxlen=self.trail) for _ in range(g.N)]
-        self._points: dict[str, str] = {}
+        self._fresh: list[deque[tuple[float, float, float]]] = [
+            deque(maxlen=self.trail) for _ in range(g.N)
+        ]
+        self._r = (0.0, 0.0, 0.0)
         self._k = -1
         self._t_ns = 0
         s = g.size
@@ -408,9 +422,11 @@ class FormationScene:
             )
         text = json.dumps({"deletions": [], "entities": ents}, separators=(",", ":"))
         parts = _MARK.split(text)
-        self._pieces = parts[0::2]
-        self._slots = parts[1::2]
+        # one % fills every slot: the pieces (with % escaped) around a %s per slot
+        self._template = "%s".join(piece.replace("%", "%%") for piece in parts[0::2])
+        self._fill = itemgetter(*parts[1::2])
         self._delta = [_plane(v) for v in g.delta]
+        self._sign = [float(v) for v in g.d]
 
     @property
     def k(self) -> int:
@@ -428,34 +444,30 @@ class FormationScene:
         ps = [_plane(v) for v in y]
         if len(ps) != g.N:
             raise ValueError(f"scene step {k}: expected {g.N} follower outputs, got {len(ps)}")
-        if not all(map(math.isfinite, r + tuple(c for p in ps for c in p))):
+        if not all(map(math.isfinite, chain(r, chain.from_iterable(ps)))):
             return False
-        pts = self._points
-        pts["R"] = _POINT % r
-        pts["M"] = _POINT % (-r[0], -r[1], -r[2])
-        for i, (p, dl, trail) in enumerate(zip(ps, self._delta, self._trails), start=1):
-            text = _POINT % p
-            pts[f"P{i}"] = text
-            trail.append(text)
-            sign = float(g.d[i - 1])
-            pts[f"G{i}"] = _POINT % (sign * r[0] + dl[0], sign * r[1] + dl[1], sign * r[2] + dl[2])
-        sec, nsec = divmod(t_ns, 1_000_000_000)
-        pts["TS"] = f'{{"sec":{sec},"nsec":{nsec}}}'
-        self._k, self._t_ns = k, t_ns
+        for fresh, p in zip(self._fresh, ps):
+            fresh.append(p)
+        self._r, self._k, self._t_ns = r, k, t_ns
         return True
 
     def payload(self) -> bytes:
         """The JSON of the scene at the last update (raises before the first)."""
         if self._k < 0:
             raise ValueError("scene: payload() before the first update()")
-        pts = self._points
-        for i, trail in enumerate(self._trails, start=1):
+        r = self._r
+        pts = {"R": _POINT % r, "M": _POINT % (-r[0], -r[1], -r[2])}
+        sec, nsec = divmod(self._t_ns, 1_000_000_000)
+        pts["TS"] = f'{{"sec":{sec},"nsec":{nsec}}}'
+        for i, (trail, fresh, dl, sign) in enumerate(
+            zip(self._trails, self._fresh, self._delta, self._sign), start=1
+        ):
+            trail.extend(map(_POINT.__mod__, fresh))
+            fresh.clear()
+            pts[f"P{i}"] = trail[-1]
             pts[f"T{i}"] = "[" + ",".join(trail) + "]"
-        out = [self._pieces[0]]
-        for name, piece in zip(self._slots, self._pieces[1:]):
-            out.append(pts[name])
-            out.append(piece)
-        return "".join(out).encode()
+            pts[f"G{i}"] = _POINT % (sign * r[0] + dl[0], sign * r[1] + dl[1], sign * r[2] + dl[2])
+        return (self._template % self._fill(pts)).encode()
 
 
 # -------------------------------------------------------------------------------- events
@@ -566,15 +578,13 @@ class RunEvents:
 
 def max_abs_error(e: Sequence[np.ndarray]) -> float:
     """max_i |e_i|_inf of a step (NaN if any entry is NaN; 0 for no entries)."""
-    worst = 0.0
-    for v in e:
-        a = np.asarray(v, dtype=float)
-        if a.size:
-            m = float(np.max(np.abs(a)))
-            if math.isnan(m):
-                return math.nan
-            worst = max(worst, m)
-    return worst
+    try:
+        flat = np.concatenate([np.asarray(v, dtype=float).reshape(-1) for v in e])
+    except ValueError:  # no vectors
+        return 0.0
+    if not flat.size:
+        return 0.0
+    return float(np.max(np.abs(flat)))  # NaN propagates
 
 
 # ------------------------------------------------------------------------------ the log
