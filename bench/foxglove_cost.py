@@ -89,11 +89,16 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|")
     for k, v in res.items():
         print(f"| {k} | {med[k]:.1f} | {', '.join(f'{x * 1e6:.0f}' for x in v)} |")
-    print(f"view channels: +{med['log+views'] - med['log']:.1f} us / step")
+    print(
+        f"view channels: +{med['log+views'] - med['log']:.1f} us / step "
+        f"({med['log+views'] / med['log']:.2f} x the log without them)"
+    )
+    print(f"live / log (same thread, same load) = {med['live'] / med['log']:.2f}")
     print(
         f"live (rate 30, client {'subscribed' if client_seen else 'absent'}, step period "
         f"{args.period:g} ms): {med['live']:.1f} us / step = "
-        f"{100 * med['live'] / (args.period * 1000):.2f} % of the step period"
+        f"{100 * med['live'] / (args.period * 1000):.2f} % of that period (a loaded machine "
+        "inflates the us, not the period: compare with the log's cost instead)"
     )
     return 0
 
