@@ -643,8 +643,12 @@ def _live(args: argparse.Namespace):
     """The --live observer of ``bipform run`` (None without --live)."""
     if args.live is None:
         return None
+    from importlib.util import find_spec
+
     from .live import LiveError, LiveView, parse_live_address
 
+    if find_spec("foxglove") is None:
+        raise UsageError("--live needs the Foxglove SDK: pip install 'bipform[live]'")
     try:
         host, port = parse_live_address(args.live)
         return LiveView(host, port, rate=args.live_rate, wait=args.live_wait)
