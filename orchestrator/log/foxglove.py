@@ -169,7 +169,7 @@ def errors_payload(
     """A ``bipform.ErrorNorms`` message: |e_i|_2 and |eta_i - d_i r|_2 for every follower."""
     rr = np.asarray(r, dtype=float).reshape(-1)
     try:
-        obs: Sequence[Any] = np.asarray(eta, dtype=float) - np.outer(d, rr)
+        obs: Any = np.asarray(eta, dtype=float) - np.outer(d, rr)
     except ValueError:  # an eta of another size: compared as given
         obs = [np.asarray(v, dtype=float).reshape(-1) - di * rr for v, di in zip(eta, d)]
     return f'{{"k":{k},"t":{t!r},"e":[{_norm_texts(e)}],"observer":[{_norm_texts(obs)}]}}'.encode()
