@@ -29,6 +29,8 @@ typical session:
   bipform run specs/paper_example.toml             co-simulate (FMUs + Zenoh peers) -> runs/*.mcap
   bipform verify runs/paper_example.mcap           prove from the log what the paper promises
   bipform plot runs/paper_example.mcap --out figs  figures like the paper's Figs 4-7
+  bipform foxglove-layout runs/paper_example.mcap -o layout.json   open the log in Foxglove
+  bipform run specs/paper_example.toml --live      watch it live in Foxglove (ws://127.0.0.1:8765)
 
 across hosts (see docs_across_hosts.md):
   bipform router -l tcp/0.0.0.0:7447               a Zenoh router, if peers cannot meet
@@ -248,6 +250,29 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--run-id", help="run id (default: generated)")
     r.add_argument("--force", action="store_true", help="run even if the certificate fails")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument(
+        "--live",
+        nargs="?",
+        const="127.0.0.1:8765",
+        default=None,
+        metavar="HOST:PORT",
+        help="serve the scene, errors, events and status over the Foxglove WebSocket protocol "
+        "while the run steps (default 127.0.0.1:8765), then the final state until Ctrl-C",
+    )
+    r.add_argument(
+        "--live-rate",
+        type=float,
+        default=30.0,
+        metavar="HZ",
+        help="steps sent to the live view per second at most (0: every step; default 30)",
+    )
+    r.add_argument(
+        "--live-wait",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="wait up to S seconds before step 0 for a live client subscribed to every channel",
+    )
 
     a = sub.add_parser(
         "agent",
@@ -270,6 +295,16 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("rest", nargs=argparse.REMAINDER)
     pl = sub.add_parser("plot", help="plot a recorded MCAP log (paper's Figs 4-7)", add_help=False)
     pl.add_argument("rest", nargs=argparse.REMAINDER)
+    for name, text in (
+        (
+            "foxglove-layout",
+            "write a Foxglove layout for a log (scene, error plots, status, events)",
+        ),
+        ("scene-png", "draw a log's formation scene (the /formation/scene data) to a PNG"),
+    ):
+        sub.add_parser(name, help=text, add_help=False).add_argument(
+            "rest", nargs=argparse.REMAINDER
+        )
 
     dm = sub.add_parser(
         "demo",
@@ -292,6 +327,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("plant-host", "bipform.orchestrator.plants.host:plant_host_main"),
         ("verify", "bipform.orchestrator.log.verify:verify_main"),
         ("plot", "bipform.orchestrator.log.plot:plot_main"),
+        ("foxglove-layout", "bipform.orchestrator.log.layout:layout_main"),
+        ("scene-png", "bipform.orchestrator.log.sceneplot:scene_png_main"),
         ("fmus inspect", "bipform.orchestrator.plants.thirdparty:inspect_main"),
     ):
         words = name.split()
@@ -559,6 +596,7 @@ def run_to_log(
     timeout=10.0,
     progress=True,
     key_file=None,
+    extra_observers=(),
 ):
     """Load, run with the sealing MCAP logger (and a progress bar), return (result, log path).
 
@@ -582,6 +620,7 @@ def run_to_log(
     observers: list[Any] = [McapLogger(out, threaded=True, seal_secret=secret)]
     if progress:
         observers.append(ProgressBar())
+    observers.extend(extra_observers)
     res = run(
         sc,
         law=law,
@@ -620,7 +659,25 @@ def _summary(res, out: str) -> str:
     return "\n".join(lines)
 
 
+def _live(args: argparse.Namespace):
+    """The --live observer of ``bipform run`` (None without --live)."""
+    if args.live is None:
+        return None
+    from importlib.util import find_spec
+
+    from .live import LiveError, LiveView, parse_live_address
+
+    if find_spec("foxglove") is None:
+        raise UsageError("--live needs the Foxglove SDK: pip install 'bipform[live]'")
+    try:
+        host, port = parse_live_address(args.live)
+        return LiveView(host, port, rate=args.live_rate, wait=args.live_wait)
+    except LiveError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _run(args: argparse.Namespace) -> int:
+    live = _live(args)
     res, out = run_to_log(
         args.spec,
         args.out,
@@ -634,12 +691,19 @@ def _run(args: argparse.Namespace) -> int:
         timeout=args.timeout,
         progress=not args.no_progress,
         key_file=args.key_file,
+        extra_observers=[live] if live is not None else [],
     )
-    print(_summary(res, out))
+    print(_summary(res, out), flush=True)
     if res.error:
         print(f"error: {res.error}", file=sys.stderr)
-        return 1
-    return 0
+    if live is not None and live.serving and res.status == "interrupted":
+        live.close()
+    elif live is not None and live.serving:
+        print(
+            f"live: {live.url} serves the final state; Ctrl-C to stop", file=sys.stderr, flush=True
+        )
+        live.serve_forever()
+    return 1 if res.error else 0
 
 
 def _demo(args: argparse.Namespace) -> int:

@@ -93,6 +93,7 @@ from mcap.stream_reader import StreamReader
 from ...agents.control.model import Scenario
 from ...errors import BipformError
 from ..observers import RunInfo, RunResult, StepRecord
+from .foxglove import DEFAULT_TRAIL, VIEW_METADATA, LogView
 from .mcapwrite import COMPRESSIONS, NATIVE_LOG, McapWriter, SealedChunk
 from .seal import SEAL_SCHEMA, SEAL_SCHEME, SEAL_TOPIC, LogSealer, log_key
 
@@ -348,6 +349,9 @@ class McapLogger:
     seal_secret : the run secret: seal the log (``seal.py``, specs/log.md "Sealed logs")
         with the log key derived from it and the run id; every chunk ends with a seal on
         ``/bipform/seal``. None: no seal (``bipform verify --key`` then fails).
+    views : also write the Foxglove view channels (``/formation/scene``, ``/formation/events``,
+        ``/formation/status``; :mod:`~bipform.orchestrator.log.foxglove`).
+    scene_trail : steps of each vehicle's trail in the scene.
     """
 
     def __init__(
@@ -361,6 +365,8 @@ class McapLogger:
         message_index: bool = True,
         threaded: bool = False,
         seal_secret: bytes | None = None,
+        views: bool = True,
+        scene_trail: int = DEFAULT_TRAIL,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise LogError(
@@ -377,6 +383,9 @@ class McapLogger:
         self._seal_secret = seal_secret
         self._sealer: LogSealer | None = None
         self._seal_channel = 0
+        self.views = views
+        self.scene_trail = int(scene_trail)
+        self._view: LogView | None = None
         self._file: io.BufferedWriter | None = None
         self._writer: McapWriter | None = None
         self._info: RunInfo | None = None
@@ -558,6 +567,8 @@ class McapLogger:
         self._pieces = tuple(p.encode() for p in self._template.split("%s"))
         self._slots_i32 = np.array(self._slots, dtype=np.int32)
         self._sizes_i32 = np.array(self._sizes, dtype=np.int32)
+        if self.views:
+            self._view = LogView(w, info, trail=self.scene_trail)
         self._flush()
 
     def step_complete(self, k: int, rec: StepRecord) -> None:
@@ -605,6 +616,8 @@ class McapLogger:
         # uncompressed chunk growth: payloads, record framing, message index entries
         framing = 31 + (16 if self.message_index else 0)
         self._chunk_bytes += sum(map(len, payloads)) + len(payloads) * framing
+        if self._view is not None:
+            self._chunk_bytes += self._view.step(k, t_ns, yr, rec) + 2 * framing
         now = time.monotonic()
         if self._chunk_bytes >= self.chunk_size or (
             self.flush_interval is not None and now - self._last_flush >= self.flush_interval
@@ -716,6 +729,11 @@ class McapLogger:
             self._close_file()
             return
         try:
+            if self._view is not None:
+                try:
+                    self._view.finish(result)
+                except Exception:  # noqa: BLE001 - the view must not cost the log its summary
+                    pass
             self._seal()
             self._writer.close_chunk()
             self._writer.add_metadata(
@@ -873,8 +891,10 @@ class LogData:
     ``metadata`` holds the raw records (name -> str dict; a name written twice keeps the
     last); ``run``, ``scenario_info``, ``design``, ``result``, ``fmus`` and ``versions`` are
     the parsed ones. ``truncated`` is True when the file has no footer (killed writer,
-    cut file) or a record could not be read; ``problems`` says what and where. Seal messages
-    (``/bipform/seal``) are not a channel here: ``seals`` counts them, unchecked.
+    cut file) or a record could not be read; ``problems`` says what and where. ``channels``
+    holds the signal channels; ``views`` counts the messages of each Foxglove view channel
+    (scene, events, status), which are not decoded. Seal messages (``/bipform/seal``) are not
+    a channel here: ``seals`` counts them, unchecked.
     """
 
     path: Path
@@ -890,6 +910,7 @@ class LogData:
     log_time_order_ok: bool
     first_disorder: str | None = None
     seals: int = 0
+    views: dict[str, int] = field(default_factory=dict)
 
     # -- parsed metadata ----------------------------------------------------------------
     @property
@@ -1108,6 +1129,8 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     rows: dict[int, dict[str, list[Any]]] = {}
+    view_ids: set[int] = set()  # the Foxglove view channels (foxglove.py): not signals
+    views: dict[str, int] = {}
     message_count = 0
     seal_ids: set[int] = set()
     seals = 0
@@ -1142,12 +1165,21 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
                     seal_ids.add(rec.id)
                     continue
                 channels.setdefault(rec.id, rec)
+                if rec.metadata.get("bipform.view") == VIEW_METADATA["bipform.view"]:
+                    view_ids.add(rec.id)
             elif isinstance(rec, Metadata):
                 metadata[rec.name] = dict(rec.metadata)
             elif isinstance(rec, Attachment):
                 attachments[rec.name] = AttachmentData(
                     rec.name, rec.media_type, bytes(rec.data), rec.log_time, rec.create_time
                 )
+            elif isinstance(rec, Message) and rec.channel_id in view_ids:
+                view = channels[rec.channel_id].topic
+                views[view] = views.get(view, 0) + 1
+                if rec.log_time < last_time and order_ok:
+                    order_ok = False
+                    first_disorder = f"{view} seq {rec.sequence}: log time {rec.log_time} ns"
+                last_time = max(last_time, rec.log_time)
             elif isinstance(rec, Message):
                 if rec.channel_id in seal_ids:
                     seals += 1  # checked by seal.check_seals (bipform verify --key)
@@ -1184,6 +1216,8 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
 
     out_channels: dict[str, ChannelData] = {}
     for cid, ch in channels.items():
+        if cid in view_ids:
+            continue
         slot = rows.get(cid, {"k": [], "seq": [], "lt": [], "pt": [], "v": [], "extra": []})
         agent, signal = parse_topic(ch.topic)
         size = int(ch.metadata.get("size", 0)) if ch.metadata.get("size", "").isdigit() else None
@@ -1229,4 +1263,5 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
         log_time_order_ok=order_ok,
         first_disorder=first_disorder,
         seals=seals,
+        views=views,
     )
