@@ -70,6 +70,7 @@ __all__ = [
     "compile_count",
     "default_cache_dir",
     "fmu_sha256",
+    "plant_fmu_key",
     "plant_layout",
 ]
 
@@ -289,18 +290,8 @@ def build_plant_fmu(
     FmuBuildError
         No C compiler found (``$CC``, else ``cc``/``gcc``/``clang``) or compilation failed.
     """
+    plant, sources, key = _keyed(A, B, C, D, x0, Ts, model_name, fmi_version, description)
     fmi_version = _check_fmi_version(fmi_version)
-    if not isinstance(model_name, str) or not _MODEL_NAME_RE.fullmatch(model_name):
-        raise ValueError(
-            f"model_name must be a C identifier of 1-64 characters "
-            f"([A-Za-z_][A-Za-z0-9_]*), got {model_name!r}"
-        )
-    if not isinstance(description, str):
-        raise ValueError(f"description must be a str, got {type(description).__name__}")
-    plant = _Plant.from_arrays(A, B, C, D, x0, Ts)
-
-    sources = _source_files(fmi_version)
-    key = _cache_key(plant, model_name, fmi_version, description, sources)
     token = "{" + "-".join((key[0:8], key[8:12], key[12:16], key[16:20], key[20:32])) + "}"
 
     out = pathlib.Path(out_path)
@@ -459,6 +450,47 @@ class _Plant:
 
         # copies: the caller may mutate its arrays afterwards
         return cls(A=A.copy(), B=B.copy(), C=C.copy(), D=D.copy(), x0=x0.copy(), Ts=Ts_f)
+
+
+def plant_fmu_key(
+    A: Any,
+    B: Any,
+    C: Any,
+    D: Any,
+    x0: Any,
+    Ts: float,
+    *,
+    model_name: str = "plant",
+    fmi_version: int = 2,
+    description: str = "",
+) -> str:
+    """The SHA-256 (hex) of everything :func:`build_plant_fmu` builds an FMU from (matrices,
+    sizes, names, FMI version, C sources, builder version): equal keys, identical FMUs."""
+    return _keyed(A, B, C, D, x0, Ts, model_name, fmi_version, description)[2]
+
+
+def _keyed(
+    A: Any,
+    B: Any,
+    C: Any,
+    D: Any,
+    x0: Any,
+    Ts: float,
+    model_name: str,
+    fmi_version: int,
+    description: str,
+) -> tuple[_Plant, dict[str, bytes], str]:
+    fmi_version = _check_fmi_version(fmi_version)
+    if not isinstance(model_name, str) or not _MODEL_NAME_RE.fullmatch(model_name):
+        raise ValueError(
+            f"model_name must be a C identifier of 1-64 characters "
+            f"([A-Za-z_][A-Za-z0-9_]*), got {model_name!r}"
+        )
+    if not isinstance(description, str):
+        raise ValueError(f"description must be a str, got {type(description).__name__}")
+    plant = _Plant.from_arrays(A, B, C, D, x0, Ts)
+    sources = _source_files(fmi_version)
+    return plant, sources, _cache_key(plant, model_name, fmi_version, description, sources)
 
 
 def _float_array(name: str, value: Any) -> np.ndarray:

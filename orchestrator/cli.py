@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ..agents.peer.cli_common import add_zenoh_config_args
+from ..argtypes import nonnegative_float, nonnegative_int, positive_float, positive_int
 
 __all__ = ["main"]
 
@@ -74,7 +75,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     s.add_argument("spec")
     s.add_argument("--law", "--controller", dest="law", choices=["state", "output"])
-    s.add_argument("--steps", type=int)
+    s.add_argument("--steps", type=positive_int)
     s.add_argument("--force", action="store_true", help="simulate even if the certificate fails")
 
     sc = sub.add_parser("scenario", help="scenario tools (generate)")
@@ -85,10 +86,14 @@ def _parser() -> argparse.ArgumentParser:
         description="Generate a structurally balanced signed digraph with cycles, heterogeneous "
         "plants and offsets; the generated scenario passes its certificate.",
     )
-    g.add_argument("--agents", "-N", type=int, required=True, help="number of followers")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--extra-links", type=float, default=1.0, help="extra links per agent (cycles)")
-    g.add_argument("--feedthrough", type=int, default=0, help="agents with D != 0 plants")
+    g.add_argument("--agents", "-N", type=positive_int, required=True, help="number of followers")
+    g.add_argument("--seed", type=nonnegative_int, default=0)
+    g.add_argument(
+        "--extra-links", type=nonnegative_float, default=1.0, help="extra links per agent (cycles)"
+    )
+    g.add_argument(
+        "--feedthrough", type=nonnegative_int, default=0, help="agents with D != 0 plants"
+    )
     g.add_argument("--leader", choices=["ramp", "circle"], default="ramp")
     g.add_argument("--law", choices=["state", "output"], default="state")
     g.add_argument("--steps", type=int, default=200)
@@ -119,8 +124,18 @@ def _parser() -> argparse.ArgumentParser:
         "Refuses to start when the certificate fails, unless --force.",
     )
     r.add_argument("spec")
-    r.add_argument("--out", "-o", help="MCAP log to write (default runs/<scenario>.mcap)")
-    r.add_argument("--steps", type=int, help="number of steps (default: the spec's run.steps)")
+    r.add_argument(
+        "--out",
+        "-o",
+        help="MCAP log to write (default runs/<scenario>.mcap); written as OUT.<pid>.partial "
+        "and renamed when the run ends",
+    )
+    r.add_argument(
+        "--overwrite", action="store_true", help="replace the log if the file exists already"
+    )
+    r.add_argument(
+        "--steps", type=positive_int, help="number of steps (default: the spec's run.steps)"
+    )
     r.add_argument(
         "--controller",
         "--law",
@@ -143,7 +158,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--agents-per-process",
-        type=int,
+        type=positive_int,
         default=1,
         metavar="K",
         help="controller peers hosted per agent process (default 1)",
@@ -208,14 +223,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--join-timeout",
-        type=float,
+        type=positive_float,
         default=None,
         metavar="S",
         help="seconds for agents and plant hosts to join (default 60; 300 with other hosts)",
     )
     r.add_argument(
         "--timeout",
-        type=float,
+        type=positive_float,
         default=10.0,
         help="lock-step barrier timeout, seconds: the orchestrator's wait for every u_i(k) "
         "(always aborts; agent link timeouts, graph.link_timeout, must be shorter)",
@@ -328,7 +343,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
 
 
+def shipped_specs() -> Path:
+    """The example scenarios shipped with the package (``specs/`` of the source tree)."""
+    from importlib.resources import files
+
+    return Path(str(files("bipform.specs")))
+
+
+def resolve_spec(spec: str) -> str:
+    """``spec`` itself if it exists; else, for ``specs/NAME.toml``, ``NAME.toml`` or ``NAME``,
+    the scenario of that name shipped with the package (so README's examples work from an
+    installed package in any folder). Said on stderr when the shipped file is used."""
+    p = Path(spec)
+    if p.exists() or p.parent not in (Path("."), Path("specs")):
+        return spec
+    name = p.name if p.suffix == ".toml" else f"{p.name}.toml"
+    shipped = shipped_specs() / name
+    if not shipped.is_file():
+        return spec
+    print(f"{spec}: not here; using the scenario shipped with bipform: {shipped}", file=sys.stderr)
+    return str(shipped)
+
+
 def _dispatch(args: argparse.Namespace) -> int:
+    if isinstance(getattr(args, "spec", None), str):
+        args.spec = resolve_spec(args.spec)
     if args.command == "design":
         return _design(args)
     if args.command == "simulate":
@@ -539,6 +578,12 @@ def _inject_options(
     return text, agents
 
 
+def default_log_path(sc, law: str) -> Path:
+    """``runs/<scenario>.mcap`` (``runs/<scenario>_<law>.mcap`` for the other law)."""
+    suffix = "" if law == sc.run.law else f"_{law}"
+    return Path("runs") / f"{sc.name}{suffix}.mcap"
+
+
 def run_to_log(
     spec: str,
     out: str | None,
@@ -552,34 +597,52 @@ def run_to_log(
     run_id=None,
     timeout=10.0,
     progress=True,
+    overwrite=False,
 ):
-    """Load, run with the MCAP logger (and a progress bar), return (result, log path)."""
+    """Load, run with the MCAP logger (and a progress bar), return (result, log path).
+
+    The log is written to a ``.partial`` file beside ``out`` and renamed at the end; an
+    existing ``out`` is refused (:class:`UsageError`) unless ``overwrite``. The returned path
+    is where the log went (``<stem>-<run id>.mcap`` if another run took ``out`` meanwhile).
+    """
     from .log.mcaplog import McapLogger
     from .master import run
     from .progress import ProgressBar
 
+    bar = ProgressBar() if progress else None
+    if bar is not None:
+        bar.phase("load", f"loading {spec}")
     sc = load_resolved(spec)
     law = law or sc.run.law
-    if out is None:
-        suffix = "" if law == sc.run.law else f"_{law}"
-        out = str(Path("runs") / f"{sc.name}{suffix}.mcap")
+    out = str(default_log_path(sc, law) if out is None else out)
+    if Path(out).exists() and not overwrite:
+        raise UsageError(
+            f"{out}: a log of that name exists: --overwrite replaces it, --out names another file"
+        )
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    observers: list[Any] = [McapLogger(out, threaded=True)]
-    if progress:
-        observers.append(ProgressBar())
-    res = run(
-        sc,
-        law=law,
-        steps=steps,
-        transport=transport,
-        observers=observers,
-        force=force,
-        fmi_version=fmi,
-        fmu_dir=fmu_dir,
-        run_id=run_id,
-        timeout=timeout,
-        plant_factory=getattr(transport, "plant_factory", None),
-    )
+    logger = McapLogger(out, threaded=True, atomic=True, overwrite=overwrite)
+    observers: list[Any] = [logger]
+    if bar is not None:
+        observers.append(bar)
+    try:
+        res = run(
+            sc,
+            law=law,
+            steps=steps,
+            transport=transport,
+            observers=observers,
+            force=force,
+            fmi_version=fmi,
+            fmu_dir=fmu_dir,
+            run_id=run_id,
+            timeout=timeout,
+            plant_factory=getattr(transport, "plant_factory", None),
+            on_phase=None if bar is None else bar.phase,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    out = str(logger.final_path)
     res.log_path = out
     return res, out
 
@@ -601,19 +664,23 @@ def _summary(res, out: str) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    res, out = run_to_log(
-        args.spec,
-        args.out,
-        law=args.law,
-        steps=args.steps,
-        transport=make_transport(args),
-        force=args.force,
-        fmi=args.fmi,
-        fmu_dir=args.fmu_dir,
-        run_id=args.run_id,
-        timeout=args.timeout,
-        progress=not args.no_progress,
-    )
+    from .master import sigterm_interrupts
+
+    with sigterm_interrupts():
+        res, out = run_to_log(
+            args.spec,
+            args.out,
+            law=args.law,
+            steps=args.steps,
+            transport=make_transport(args),
+            force=args.force,
+            fmi=args.fmi,
+            fmu_dir=args.fmu_dir,
+            run_id=args.run_id,
+            timeout=args.timeout,
+            progress=not args.no_progress,
+            overwrite=args.overwrite,
+        )
     print(_summary(res, out))
     if res.error:
         print(f"error: {res.error}", file=sys.stderr)
@@ -624,11 +691,10 @@ def _run(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     """The paper's example end to end: design, co-simulate both laws, verify, plot."""
     from ..agents.control.design import design
+    from .master import sigterm_interrupts
     from .spec import load_scenario
 
-    specs = Path(__file__).resolve().parent.parent / "specs"
-    if not specs.is_dir():
-        specs = Path("specs")
+    specs = shipped_specs()
     status = 0
     out_dir = Path(args.out_dir)
     for name in ("paper_example", "paper_example_output"):
@@ -647,9 +713,13 @@ def _demo(args: argparse.Namespace) -> int:
             listen=[],
             config=None,
         )
-        res, out = run_to_log(
-            str(spec), str(out_dir / f"{name}.mcap"), transport=make_transport(ns)
-        )
+        with sigterm_interrupts():
+            res, out = run_to_log(
+                str(spec),
+                str(out_dir / f"{name}.mcap"),
+                transport=make_transport(ns),
+                overwrite=True,  # the demo's own folder: each demo replaces the last one's
+            )
         print(_summary(res, out))
         if res.error:
             print(f"error: {res.error}", file=sys.stderr)

@@ -25,8 +25,11 @@ from __future__ import annotations
 
 import os
 import secrets
+import signal
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,15 +40,54 @@ from ..agents.control.design import design as make_design
 from ..agents.control.laws import agent_configs
 from ..agents.control.model import Law, Scenario
 from ..errors import BipformError
+from . import scratch
 from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord
 from .plants.fmu import FmuPlant, Plant, PlantBatch, fmu_variables
 from .transport import AgentReply, ControllerTransport, LocalTransport, RunSetup
 
-__all__ = ["CertificateError", "Participants", "build_plants", "run", "new_run_id", "versions"]
+__all__ = [
+    "CertificateError",
+    "Participants",
+    "Terminated",
+    "build_plants",
+    "default_fmu_dir",
+    "run",
+    "new_run_id",
+    "sigterm_interrupts",
+    "versions",
+]
 
 
 class CertificateError(BipformError, ValueError):
     """The design's certificate fails; the run refuses to start unless forced."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, systemd, a container runtime) arrived: handled like Ctrl-C."""
+
+    def __init__(self, signum: int = signal.SIGTERM) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """Within the block, SIGTERM raises :class:`Terminated` in the main thread, so a run ends
+    as after Ctrl-C: controllers stopped, log finished with its result record, temporary
+    folders removed. A second SIGTERM while that happens kills the process at once."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        raise Terminated(signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @dataclass
@@ -75,9 +117,17 @@ def versions() -> dict[str, str]:
     return out
 
 
+def default_fmu_dir() -> Path:
+    """Where :func:`run` builds FMUs by default: ``<tmp>/bipform-fmus``, one sub-folder per
+    FMU content hash, so a path always holds the one FMU built from what its name hashes."""
+    import tempfile
+
+    return Path(tempfile.gettempdir()) / "bipform-fmus"
+
+
 def build_plants(
     scenario: Scenario,
-    fmu_dir: str | Path,
+    fmu_dir: str | Path | None,
     *,
     fmi_version: int = 2,
     cache_dir: str | None = None,
@@ -88,14 +138,24 @@ def build_plants(
     ``plant_factory(path, name, **settings)`` makes each participant (default
     :class:`FmuPlant`); e.g. ``ZenohTransport.plant_factory`` returns a RemotePlant for the
     participants served by a plant host on another machine.
+    ``fmu_dir`` None: content-addressed folders under :func:`default_fmu_dir`
+    (``<hash>/<participant>.fmu``), so no later build can change an FMU a log points to.
     """
     make = plant_factory or FmuPlant
     import fmpy
 
-    from ..fmus.builder import build_plant_fmu, fmu_sha256
+    from ..fmus.builder import build_plant_fmu, fmu_sha256, plant_fmu_key
 
-    out = Path(fmu_dir)
+    addressed = fmu_dir is None
+    out = default_fmu_dir() if fmu_dir is None else Path(fmu_dir)
     out.mkdir(parents=True, exist_ok=True)
+
+    def target(name: str, *matrices: np.ndarray, **settings: object) -> Path:
+        if not addressed:
+            return out / f"{name}.fmu"
+        key = plant_fmu_key(*matrices, **settings)  # type: ignore[arg-type]
+        return out / key[:32] / f"{name}.fmu"
+
     ld = scenario.leader
     infos = []
 
@@ -119,18 +179,17 @@ def build_plants(
             has_feedthrough=feed,
         )
 
-    lpath = build_plant_fmu(
-        out / "leader.fmu",
-        ld.S,
-        np.zeros((ld.h, 0)),
-        ld.C,
-        np.zeros((ld.p, 0)),
-        ld.r0,
-        scenario.run.Ts,
+    leader_args = (ld.S, np.zeros((ld.h, 0)), ld.C, np.zeros((ld.p, 0)), ld.r0, scenario.run.Ts)
+    leader_settings = dict(
         model_name="leader",
         fmi_version=fmi_version,
-        cache_dir=cache_dir,
         description=f"bipform leader (exosystem) of {scenario.name}",
+    )
+    lpath = build_plant_fmu(
+        target("leader", *leader_args, **leader_settings),
+        *leader_args,
+        cache_dir=cache_dir,
+        **leader_settings,  # type: ignore[arg-type]
     )
     leader = wrap(Path(lpath), "leader", ld.h, 0, ld.p, False)
     followers: list[Plant] = []
@@ -138,19 +197,17 @@ def build_plants(
         if f.fmu is not None:
             followers.append(third_party_plant(f, scenario.run.Ts, infos, factory=make))
             continue
-        model = f"follower_{i}"
-        path = build_plant_fmu(
-            out / f"{f.name}.fmu",
-            f.A,
-            f.B,
-            f.C,
-            f.D,
-            f.x0,
-            scenario.run.Ts,
-            model_name=model,
+        args = (f.A, f.B, f.C, f.D, f.x0, scenario.run.Ts)
+        settings = dict(
+            model_name=f"follower_{i}",
             fmi_version=fmi_version,
-            cache_dir=cache_dir,
             description=f"bipform follower {i} ({f.name}) of {scenario.name}",
+        )
+        path = build_plant_fmu(
+            target(f.name, *args, **settings),
+            *args,
+            cache_dir=cache_dir,
+            **settings,  # type: ignore[arg-type]
         )
         followers.append(wrap(Path(path), f.name, f.n, f.m, f.p, bool(np.any(f.D != 0))))
     return Participants(leader=leader, followers=followers, fmus=tuple(infos))
@@ -204,6 +261,7 @@ def run(
     timeout: float = 10.0,
     design: Design | None = None,
     plant_factory: Callable[..., Plant] | None = None,
+    on_phase: Callable[[str, str], None] | None = None,
 ) -> RunResult:
     """Co-simulate ``scenario`` in lock step; returns how the run ended.
 
@@ -212,9 +270,16 @@ def run(
     raise before any observer starts. ``plant_factory`` is handed to :func:`build_plants`.
     A transport with a ``prepare(setup)`` method gets it called before the plants' setup
     (the Zenoh transport opens its session there, which remote plants use).
+    ``on_phase(name, detail)`` is told what the run is doing before its first step: "build"
+    (the FMUs), "start" (the controllers, joining) and "step" (the lock-step loop starts: the
+    instant the rate ``RunResult.steps_per_second`` is measured from).
+    Temporary folders of the run (unpacked FMUs, keys) are removed on every exit path
+    (:mod:`~bipform.orchestrator.scratch`).
     """
     law = law or scenario.run.law
     K = scenario.run.steps if steps is None else int(steps)
+    if K < 1:
+        raise BipformError(f"steps: expected a positive number of steps, got {K}")
     for f in scenario.followers:
         if f.fmu is not None and law == "state" and len(f.fmu.states) != f.n:
             raise BipformError(
@@ -234,10 +299,46 @@ def run(
     transport = transport or LocalTransport()
     run_id = run_id or new_run_id(scenario.name)
     secret = secret if secret is not None else os.urandom(32)
-    if participants is None:
-        import tempfile
+    with scratch.run_scratch(run_id):
+        return _run(
+            scenario,
+            law=law,
+            K=K,
+            dsg=dsg,
+            transport=transport,
+            observers=observers,
+            participants=participants,
+            fmu_dir=fmu_dir,
+            fmi_version=fmi_version,
+            force=force,
+            run_id=run_id,
+            secret=secret,
+            timeout=timeout,
+            plant_factory=plant_factory,
+            on_phase=on_phase or (lambda name, detail: None),
+        )
 
-        fmu_dir = fmu_dir or Path(tempfile.gettempdir()) / "bipform-fmus" / scenario.name
+
+def _run(
+    scenario: Scenario,
+    *,
+    law: Law,
+    K: int,
+    dsg: Design,
+    transport: ControllerTransport,
+    observers: Sequence[Observer],
+    participants: Participants | None,
+    fmu_dir: str | Path | None,
+    fmi_version: int,
+    force: bool,
+    run_id: str,
+    secret: bytes,
+    timeout: float,
+    plant_factory: Callable[..., Plant] | None,
+    on_phase: Callable[[str, str], None],
+) -> RunResult:
+    if participants is None:
+        on_phase("build", f"building {scenario.N + 1} FMUs (FMI {fmi_version})")
         participants = build_plants(
             scenario, fmu_dir, fmi_version=fmi_version, plant_factory=plant_factory
         )
@@ -302,8 +403,10 @@ def run(
         for p in [leader, *fol]:
             p.setup()
         plants = PlantBatch([leader, *fol])
+        on_phase("start", f"starting {scenario.N} controllers ({transport.name}) and joining")
         transport.start(setup)
         t0 = time.perf_counter()  # the rate counts the lock-step loop, not the join
+        on_phase("step", f"{K} steps")
         y_prev: list[np.ndarray | None] = [None] * len(fol)
         no_input = np.zeros(0)  # the leader takes no input
         for k in range(K):
@@ -319,6 +422,9 @@ def run(
         result.status = "ok"
         if last_e is not None:
             result.max_error_final = float(max(np.max(np.abs(v)) for v in last_e))
+    except Terminated as exc:
+        result.status = "interrupted"
+        result.error = f"terminated by {exc} at step {k}"
     except KeyboardInterrupt:
         result.status = "interrupted"
         result.error = f"interrupted by the user at step {k}"
@@ -354,5 +460,9 @@ def run(
             if result.max_error_final is not None:
                 result.converged = bool(result.max_error_final < 1e-6)
             for ob in started:
-                ob.finish(result)
+                try:
+                    ob.finish(result)
+                except BipformError as exc:  # e.g. the disk is full: said, not raised
+                    result.status = "error"
+                    result.error = f"{result.error}; {exc}" if result.error else str(exc)
     return result

@@ -28,6 +28,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from ...argtypes import positive_float
 from ...errors import BipformError
 from .cli_common import add_session_args, serve
 from .keys import validate_run_id
@@ -86,7 +87,7 @@ def build_parser(prog: str = "bipform agent") -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--join-timeout",
-        type=float,
+        type=positive_float,
         default=60.0,
         metavar="S",
         help="seconds to wait for the orchestrator and the configuration (default 60)",

@@ -78,6 +78,7 @@ import queue
 import struct
 import threading
 import time
+import zlib
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from itertools import chain, compress, starmap
@@ -215,7 +216,7 @@ def expected_topics(N: int, law: str) -> list[str]:
 def parse_topic(topic: str) -> tuple[int | None, str]:
     """``/agent/3/eta`` -> (3, "eta"); ``/leader/r`` -> (None, "r"); max error -> (None, ...)."""
     parts = topic.strip("/").split("/")
-    if len(parts) == 3 and parts[0] == "agent" and parts[1].isdigit():
+    if len(parts) == 3 and parts[0] == "agent" and parts[1].isascii() and parts[1].isdigit():
         return int(parts[1]), parts[2]
     if len(parts) == 2 and parts[0] == "leader":
         return None, parts[1]
@@ -344,6 +345,16 @@ class McapLogger:
         runs, and handing every step to a thread only adds GIL hand-offs. ``finish`` waits
         for the thread first; an error in it surfaces at the next call. A crash loses the
         open chunk and at most the two closed chunks not yet written.
+    atomic : write to ``<path>.<pid>.partial`` in the same folder and rename it to ``path``
+        when the log is finished (also after a failed run), so ``path`` never holds a log
+        being written or two runs' bytes. A killed process leaves the ``.partial`` file, which
+        reads like any truncated log.
+    overwrite : replace an existing ``path``. Without it ``start`` refuses an existing file,
+        and a log that finds ``path`` taken at the end (another run finished first) is
+        published as ``<stem>-<run id>.mcap`` instead; :attr:`final_path` says where it went.
+
+    A write that fails (disk full, file size limit) raises :class:`LogError` naming the log,
+    the step and the steps already on disk; nothing more is written to the file after it.
     """
 
     def __init__(
@@ -356,6 +367,8 @@ class McapLogger:
         fsync: bool = False,
         message_index: bool = True,
         threaded: bool = False,
+        atomic: bool = False,
+        overwrite: bool = True,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise LogError(
@@ -364,6 +377,13 @@ class McapLogger:
         if chunk_size <= 0:
             raise LogError(f"chunk_size: expected a positive byte count, got {chunk_size}")
         self.path = Path(path)
+        #: where the finished log is (``path``, unless another run took it first)
+        self.final_path = self.path
+        self.atomic = atomic
+        self.overwrite = overwrite
+        self._partial: Path | None = None
+        self._failed: BaseException | None = None  # a write failed: the file is left alone
+        self._on_disk = 0  # steps 0.._on_disk-1 are in complete chunks on disk
         self.chunk_size = int(chunk_size)
         self.compression = compression
         self.flush_interval = flush_interval
@@ -392,7 +412,7 @@ class McapLogger:
         self._Cr = np.zeros((0, 0))
         self.bytes_written = 0
         self.threaded = threaded
-        self._queue: queue.Queue[SealedChunk | None] = queue.Queue(maxsize=2)
+        self._queue: queue.Queue[tuple[SealedChunk, int] | None] = queue.Queue(maxsize=2)
         self._thread: threading.Thread | None = None
         self._thread_error: BaseException | None = None
 
@@ -425,12 +445,29 @@ class McapLogger:
         """Open the file; write the header, metadata, attachments, schemas and channels."""
         if self._writer is not None:
             raise LogError(f"{self.path}: start() called twice")
+        if not self.overwrite and self.path.exists():
+            raise LogError(
+                f"{self.path}: a log of that name exists (--overwrite replaces it; --out "
+                "names another file)"
+            )
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
+        target = self.path
+        if self.atomic:
+            target = self._partial = self.path.with_name(f"{self.path.name}.{os.getpid()}.partial")
+        try:
+            self._file = open(target, "wb")  # noqa: SIM115 - closed in finish()
+        except OSError as exc:
+            raise LogError(f"{target}: cannot write: {exc.strerror or exc}") from None
         try:
             self._start(info)
-        except BaseException:
+        except BaseException as exc:
+            self._failed = exc
             self._close_file()
+            if self._partial is not None:
+                self._partial.unlink(missing_ok=True)
+                self._partial = None
+            if isinstance(exc, OSError):
+                raise LogError(f"{target}: cannot write the log's header: {_why(exc)}") from None
             raise
 
     def _start(self, info: RunInfo) -> None:
@@ -543,20 +580,47 @@ class McapLogger:
         self._sizes_i32 = np.array(self._sizes, dtype=np.int32)
         self._flush()
 
+    @property
+    def writing_path(self) -> Path:
+        """The file being written: ``path``, or its ``.partial`` file with ``atomic``."""
+        return self._partial if self._partial is not None else self.path
+
     def step_complete(self, k: int, rec: StepRecord) -> None:
         """Write every signal of step k (k must follow the previous step)."""
         if self._thread_error is not None:
-            raise LogError(f"{self.path}: the writer thread failed: {self._thread_error}")
-        self._write_step(k, rec)
+            exc = self._thread_error
+            if isinstance(exc, OSError):
+                self._failed = exc
+                raise self._write_failure(exc, k)
+            raise LogError(f"{self.path}: the writer thread failed: {exc}")
+        if self._failed is not None:
+            raise self._write_failure(self._failed, k)
+        try:
+            self._write_step(k, rec)
+        except OSError as exc:
+            self._failed = exc
+            raise self._write_failure(exc, k) from None
+
+    def _write_failure(self, exc: BaseException, k: int | None) -> LogError:
+        """What a failed write means for the user: which log, which step, what is readable."""
+        where = f"step {k}" if k is not None else "the end of the run"
+        done = self._on_disk
+        readable = f"steps 0..{done - 1} are on disk and readable" if done else "no step is on disk"
+        return LogError(
+            f"{self.path}: cannot write {where}: {_why(exc)}; {readable} "
+            f"(bipform verify {self.path}; bipform recover {self.path} --out FIXED.mcap)"
+        )
 
     def _drain(self) -> None:
         while True:
-            sealed = self._queue.get()
-            if sealed is None:
+            item = self._queue.get()
+            if item is None:
                 return
+            sealed, steps = item
             if self._thread_error is None:
                 try:
                     self._write_chunk(sealed)
+                    self._on_disk = steps
                 except BaseException as exc:  # noqa: BLE001 - reported at the next call
                     self._thread_error = exc
 
@@ -697,7 +761,14 @@ class McapLogger:
         self._finished = True
         if self._writer is None:
             self._close_file()
+            self._publish()
             return
+        if self._failed is None and isinstance(self._thread_error, OSError):
+            self._failed = self._thread_error
+        if self._failed is not None:
+            self._close_file()
+            self._publish()
+            raise self._write_failure(self._failed, None)
         try:
             self._writer.close_chunk()
             self._writer.add_metadata(
@@ -719,8 +790,38 @@ class McapLogger:
                 self._file.flush()
                 if self.fsync:
                     os.fsync(self._file.fileno())
+        except OSError as exc:
+            self._failed = exc
+            self._close_file()
+            self._publish()
+            raise self._write_failure(exc, None) from None
         finally:
             self._close_file()
+        self._publish()
+
+    def _publish(self) -> None:
+        """Move the ``.partial`` file to its name (atomic); never replace another run's log
+        without ``overwrite``: take ``<stem>-<run id>.mcap`` then."""
+        part, self._partial = self._partial, None
+        if part is None or not part.exists():
+            return
+        if self.overwrite:
+            os.replace(part, self.path)
+            return
+        run_id = self._info.run_id if self._info is not None else str(os.getpid())
+        for cand in (self.path, self.path.with_name(f"{self.path.stem}-{run_id}.mcap")):
+            try:
+                os.link(part, cand)  # fails if cand exists: no run's log is replaced
+            except FileExistsError:
+                continue
+            except OSError:
+                os.replace(part, cand)  # no hard links here (some file systems)
+                self.final_path = cand
+                return
+            os.unlink(part)
+            self.final_path = cand
+            return
+        self.final_path = part  # both names taken: the log stays where it was written
 
     def close(self) -> None:
         """Finish with status "error" if the run never called :meth:`finish`."""
@@ -735,11 +836,12 @@ class McapLogger:
         self._last_flush = time.monotonic()
         if sealed is None or not self.threaded:
             self._write_chunk(sealed)
+            self._on_disk = self._next_k
             return
         if self._thread is None:
             self._thread = threading.Thread(target=self._drain, name="bipform-mcap", daemon=True)
             self._thread.start()
-        self._queue.put(sealed)  # waits while two chunks are not yet written
+        self._queue.put((sealed, self._next_k))  # waits while two chunks are not yet written
 
     def _write_chunk(self, sealed: SealedChunk | None) -> None:
         assert self._writer is not None and self._file is not None
@@ -755,8 +857,26 @@ class McapLogger:
             try:
                 self.bytes_written = self._file.tell()
                 self._file.close()
+            except OSError:
+                if self._failed is None:
+                    raise
+                # the disk is still full: what the buffer held is lost, the file is
+                # closed anyway (it ends inside a record: a truncated log)
             finally:
                 self._file = None
+
+
+def _why(exc: BaseException) -> str:
+    """An OSError as the user needs it: "No space left on device (ENOSPC)"."""
+    if isinstance(exc, OSError) and exc.errno is not None:
+        import errno
+
+        name = errno.errorcode.get(exc.errno, str(exc.errno))
+        hint = " (the file system is full)" if exc.errno in (errno.ENOSPC, errno.EDQUOT) else ""
+        if exc.errno == errno.EFBIG:
+            hint = " (a file size limit, e.g. ulimit -f)"
+        return f"{exc.strerror or exc} [{name}]{hint}"
+    return str(exc)
 
 
 def _plain(obj: Any) -> Any:
@@ -858,17 +978,23 @@ class LogData:
     message_count: int
     log_time_order_ok: bool
     first_disorder: str | None = None
+    #: what the file's CRCs and embedded documents say is wrong with its bytes (a file
+    #: changed after it was written): data section CRC, summary CRC, unparsable metadata
+    integrity: list[str] = field(default_factory=list)
 
     # -- parsed metadata ----------------------------------------------------------------
     @property
     def run(self) -> dict[str, Any]:
+        """``bipform.run`` with its numbers parsed (a value that does not parse is left out;
+        :func:`read_log` names it in ``integrity``)."""
         raw = self.metadata.get("bipform.run", {})
         out: dict[str, Any] = dict(raw)
-        for key in ("steps", "Ts_ns", "N"):
+        for key, kind in (("steps", int), ("Ts_ns", int), ("N", int), ("Ts", float)):
             if key in raw:
-                out[key] = int(raw[key])
-        if "Ts" in raw:
-            out["Ts"] = float(raw["Ts"])
+                try:
+                    out[key] = kind(raw[key])
+                except ValueError:
+                    del out[key]
         if "forced" in raw:
             out["forced"] = raw["forced"] == "true"
         return out
@@ -879,8 +1005,10 @@ class LogData:
 
     @property
     def design(self) -> dict[str, Any] | None:
+        """The parsed ``bipform.design`` (None if absent or not a JSON object)."""
         raw = self.metadata.get("bipform.design")
-        return None if raw is None or "json" not in raw else json.loads(raw["json"])
+        obj = None if raw is None else _json_object(raw.get("json"))
+        return obj
 
     @property
     def versions(self) -> dict[str, str]:
@@ -888,7 +1016,13 @@ class LogData:
 
     @property
     def fmus(self) -> dict[str, dict[str, Any]]:
-        return {k: json.loads(v) for k, v in self.metadata.get("bipform.fmus", {}).items()}
+        """Participant -> its FMU record (entries that are not JSON objects are left out)."""
+        out = {}
+        for k, v in self.metadata.get("bipform.fmus", {}).items():
+            obj = _json_object(v)
+            if obj is not None:
+                out[k] = obj
+        return out
 
     @property
     def result(self) -> dict[str, Any] | None:
@@ -896,15 +1030,20 @@ class LogData:
         if raw is None:
             return None
         out: dict[str, Any] = {k: (v if v != "" else None) for k, v in raw.items()}
-        for key in ("completed", "logged_steps"):
+        for key, kind in (
+            ("completed", int),
+            ("logged_steps", int),
+            ("max_error_final", float),
+            ("steps_per_second", float),
+        ):
             if out.get(key) is not None:
-                out[key] = int(out[key])
-        for key in ("max_error_final", "steps_per_second"):
-            if out.get(key) is not None:
-                out[key] = float(out[key])
+                try:
+                    out[key] = kind(out[key])
+                except ValueError:
+                    out[key] = None
         if out.get("converged") is not None:
             out["converged"] = out["converged"] == "true"
-        out["stats"] = json.loads(raw["stats"]) if raw.get("stats") else {}
+        out["stats"] = (_json_object(raw["stats"]) or {}) if raw.get("stats") else {}
         return out
 
     @property
@@ -1004,6 +1143,51 @@ class LogData:
     def stack(self, signal: str, K: int | None = None) -> np.ndarray:
         """(K, N, size) of an agent signal with the same size for every agent."""
         return np.stack([self.agent(i, signal, K) for i in range(1, self.N + 1)], axis=1)
+
+
+def _json_object(text: Any) -> dict[str, Any] | None:
+    """``text`` parsed as a JSON object, or None (not a string, not JSON, not an object)."""
+    if not isinstance(text, str):
+        return None
+    try:
+        obj = json.loads(text)
+    except ValueError:
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def check_integrity(data: bytes, framed: Sequence[tuple[int, int, int]], footer: bool) -> list[str]:
+    """What the file's own checksums say: the Data End record's CRC-32 of the data section
+    and the footer's CRC-32 of the summary section (a zero CRC means "not computed", as the
+    MCAP specification says). A file without a footer has no such CRCs to check (it is
+    truncated, which the reader reports apart)."""
+    if not footer:
+        return []
+    out: list[str] = []
+    ends = [(start, end) for op, start, end in framed if op == _OP_DATA_END]
+    if not ends:
+        out.append("no Data End record before the footer")
+    else:
+        start, end = ends[0]
+        if end - start >= 13:
+            (want,) = struct.unpack_from("<I", data, start + 9)
+            if want and zlib.crc32(data[:start]) != want:
+                out.append(
+                    f"data section CRC mismatch (bytes 0..{start}): the file was changed "
+                    "after it was written"
+                )
+        else:
+            out.append(f"Data End record at byte {start} too short")
+    fstart, fend = framed[-1][1], framed[-1][2]
+    if fend - fstart < 9 + 20:
+        out.append(f"footer at byte {fstart} too short")
+        return out
+    summary_start, _offsets, want = struct.unpack_from("<QQI", data, fstart + 9)
+    if want:
+        first = summary_start if 0 < summary_start <= fstart else fstart
+        if zlib.crc32(data[first : fstart + 9 + 16]) != want:
+            out.append("summary CRC mismatch: the file's summary or footer was changed")
+    return out
 
 
 def scan_records(data: bytes) -> tuple[list[tuple[int, int, int]], bool, str | None]:
@@ -1146,7 +1330,8 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
     for cid, ch in channels.items():
         slot = rows.get(cid, {"k": [], "seq": [], "lt": [], "pt": [], "v": [], "extra": []})
         agent, signal = parse_topic(ch.topic)
-        size = int(ch.metadata.get("size", 0)) if ch.metadata.get("size", "").isdigit() else None
+        size_text = ch.metadata.get("size", "")
+        size = int(size_text) if size_text.isascii() and size_text.isdigit() else None
         vals = slot["v"]
         if vals:
             width = max(v.size for v in vals)
@@ -1170,6 +1355,26 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
             schema_name=schemas[ch.schema_id].name if ch.schema_id in schemas else "",
             schema_encoding=schemas[ch.schema_id].encoding if ch.schema_id in schemas else "",
         )
+    integrity = check_integrity(data, framed, footer)
+    for name, fields in (("bipform.design", ("json",)), ("bipform.result", ("stats",))):
+        for key in fields:
+            text = metadata.get(name, {}).get(key)
+            if text and _json_object(text) is None:
+                integrity.append(f"metadata {name}.{key} is not a JSON object")
+    for part, text in metadata.get("bipform.fmus", {}).items():
+        if _json_object(text) is None:
+            integrity.append(f"metadata bipform.fmus.{part} is not a JSON object")
+    for name, keys in (
+        ("bipform.run", ("steps", "Ts_ns", "N", "Ts")),
+        ("bipform.result", ("completed", "logged_steps")),
+    ):
+        for key in keys:
+            text = metadata.get(name, {}).get(key)
+            if text:
+                try:
+                    float(text) if key == "Ts" else int(text)
+                except ValueError:
+                    integrity.append(f"metadata {name}.{key} = {text!r} is not a number")
     fmt = metadata.get("bipform.run", {}).get("log_format", LOG_FORMAT)
     if fmt != LOG_FORMAT:
         raise LogError(
@@ -1188,4 +1393,5 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
         message_count=message_count,
         log_time_order_ok=order_ok,
         first_disorder=first_disorder,
+        integrity=integrity,
     )

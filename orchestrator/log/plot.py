@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from ...argtypes import positive_int
 from .mcaplog import LogData, LogError, read_log
 
 __all__ = ["plot_log", "plot_main"]
@@ -315,7 +316,7 @@ def plot_main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--out", "-o", help="output folder (default: <log folder>/<stem>_figs)")
     ap.add_argument("--show", action="store_true", help="also show the figures (needs a display)")
     ap.add_argument("--format", default="png", choices=["png", "svg", "pdf"])
-    ap.add_argument("--dpi", type=int, default=120)
+    ap.add_argument("--dpi", type=positive_int, default=120)
     ap.add_argument("--debug", action="store_true", help="show tracebacks")
     try:
         args = ap.parse_args(list(argv) if argv is not None else None)

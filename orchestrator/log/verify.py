@@ -5,6 +5,9 @@ the design in its metadata and the scenario embedded as an attachment. Each chec
 pass/fail, the measured figure and a detail line:
 
 =================  ==========================================================================
+integrity          the file's CRC-32s (data section in Data End, summary in the footer; chunk
+                   and attachment CRCs as records are read) match, and every embedded
+                   document (design, result stats, FMU records, numbers) parses.
 completeness       every step 0..K-1 of every channel, no gap, no duplicate, sequence = k,
                    log_time = publish_time = k Ts, log time monotone; a truncated file is
                    "complete up to step k". K = ``bipform.result`` completed, else run steps.
@@ -58,6 +61,7 @@ from ...agents.control.design import AgentGains, Design
 from ...agents.control.design import design as make_design
 from ...agents.control.graph import SignedGraph
 from ...agents.control.refsim import simulate
+from ...argtypes import nonnegative_float, positive_float
 from .mcaplog import LogData, LogError, expected_topics, read_log
 
 __all__ = [
@@ -514,7 +518,13 @@ def _check_completeness(c: _Ctx) -> Check:
         if n and not (name == "gaps" and log.truncated and not dups):
             problems.append(f"{n} {name}")
     if log.truncated:
-        problems.insert(0, "log truncated: " + "; ".join(log.problems or ["no footer"]))
+        problems.insert(
+            0,
+            "log truncated: "
+            + "; ".join(log.problems or ["no footer"])
+            + f" (bipform recover {log.path} --out FIXED.mcap rewrites its readable part "
+            "as a complete, indexed log)",
+        )
     elif log.problems:
         problems.insert(0, "unreadable records: " + "; ".join(log.problems[:3]))
     up_to = c.Kc - 1
@@ -1095,7 +1105,16 @@ def _check_transport(c: _Ctx) -> Check:
     return Check("transport", used == 0, figure, detail, value=float(sum(counts.values())))
 
 
+def _check_integrity(c: _Ctx) -> Check:
+    bad = list(c.log.integrity)
+    bad += [p for p in c.log.problems if "CRC" in p or "crc" in p]
+    if bad:
+        return Check("integrity", False, f"{len(bad)} problems", "; ".join(bad[:4]))
+    return Check("integrity", True, "CRCs match, metadata parses")
+
+
 _CHECKS: dict[str, Callable[[_Ctx], Check]] = {
+    "integrity": _check_integrity,
     "completeness": _check_completeness,
     "run_status": _check_run_status,
     "certificate": _check_certificate,
@@ -1124,7 +1143,19 @@ def verify_data(
     debug: bool = False,
 ) -> Report:
     """Run every check on an already read log (see the module docstring)."""
-    c = _Ctx(log, tol, rate_margin, rel, law_tol, tol_thirdparty)
+    try:
+        c = _Ctx(log, tol, rate_margin, rel, law_tol, tol_thirdparty)
+    except Exception as exc:  # noqa: BLE001 - a malformed log fails, it does not crash
+        if debug:
+            raise
+        return Report(
+            path=str(log.path),
+            checks=[Check("log", False, "unreadable", f"{type(exc).__name__}: {exc}")],
+            complete_up_to=-1,
+            steps_expected=0,
+            truncated=log.truncated,
+            run={},
+        )
     checks = []
     for name, fn in _CHECKS.items():
         try:
@@ -1167,31 +1198,31 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("log", help="the run's .mcap file")
     ap.add_argument(
         "--tol",
-        type=float,
+        type=positive_float,
         default=1e-6,
         help="final formation / observer / estimator error bound (default 1e-6)",
     )
     ap.add_argument(
         "--rate-margin",
-        type=float,
+        type=nonnegative_float,
         default=0.1,
         help="allowed excess of the decay rate over the slowest mode (default 0.1)",
     )
     ap.add_argument(
         "--rel",
-        type=float,
+        type=positive_float,
         default=1e-9,
         help="relative tolerance of the design and replay checks (default 1e-9)",
     )
     ap.add_argument(
         "--law-tol",
-        type=float,
+        type=positive_float,
         default=1e-12,
         help="relative tolerance of the consistency checks (default 1e-12)",
     )
     ap.add_argument(
         "--tol-thirdparty",
-        type=float,
+        type=positive_float,
         default=0.1,
         help="final formation error bound of agents whose plant is a third-party FMU "
         "(identified, possibly nonlinear; default 0.1)",
@@ -1216,6 +1247,15 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:  # noqa: BLE001 - a damaged log is named, never a traceback
+        if args.debug:
+            raise
+        print(
+            f"error: {args.log}: cannot verify: {type(exc).__name__}: {exc} "
+            "(the file is damaged; --debug shows the traceback)",
+            file=sys.stderr,
+        )
         return 1
     if args.json:
         print(json.dumps(report.to_json(), indent=2))

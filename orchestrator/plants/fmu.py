@@ -27,7 +27,6 @@ import functools
 import itertools
 import os
 import shutil
-import tempfile
 import warnings
 from collections import deque
 from collections.abc import Sequence
@@ -37,6 +36,7 @@ from typing import Any, NoReturn, Protocol, cast
 import numpy as np
 
 from ...errors import ParticipantError
+from .. import scratch
 
 __all__ = ["Plant", "FmuPlant", "PlantBatch", "fmu_variables"]
 
@@ -183,7 +183,7 @@ class FmuPlant:
         from fmpy.fmi2 import FMU2Slave
         from fmpy.fmi3 import FMU3Slave
 
-        self._tmp = tempfile.mkdtemp(prefix=f"bipform-{self.name}-")
+        self._tmp = scratch.mkdtemp(prefix=f"bipform-{self.name}-")
         unzip = fmpy.extract(str(self.path), unzipdir=self._tmp)
         cls = FMU3Slave if self.fmi3 else FMU2Slave
         try:

@@ -62,6 +62,7 @@ import numpy as np
 from ...agents.peer.cli_common import add_session_args, serve
 from ...agents.peer.keys import RunKeys, validate_run_id
 from ...agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version
+from ...argtypes import positive_float
 from ...errors import BipformError, ParticipantError, PeerError, ProtocolError
 
 if TYPE_CHECKING:
@@ -678,7 +679,7 @@ def build_parser(prog: str = "bipform plant-host") -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--join-timeout",
-        type=float,
+        type=positive_float,
         default=300.0,
         metavar="S",
         help="seconds to wait for the orchestrator and the configuration (default 300)",

@@ -70,7 +70,6 @@ import socket
 import struct
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import weakref
@@ -111,6 +110,7 @@ from ...errors import (
     ProtocolError,
     TransportTimeout,
 )
+from .. import scratch
 from ..plants.fmu import FmuPlant, Plant
 from ..plants.host import RemotePlant
 from ..transport import AgentReply, RunSetup
@@ -644,7 +644,7 @@ class ZenohTransport:
 
     def _tmpdir(self) -> Path:
         if self._tmp is None:
-            self._tmp = Path(tempfile.mkdtemp(prefix=f"bipform-{self.run_id}-"))
+            self._tmp = Path(scratch.mkdtemp(prefix=f"bipform-{self.run_id}-"))
         return self._tmp
 
     def _spawn(self, join_timeout: float) -> None:
