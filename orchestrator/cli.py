@@ -29,6 +29,7 @@ typical session:
   bipform run specs/paper_example.toml             co-simulate (FMUs + Zenoh peers) -> runs/*.mcap
   bipform verify runs/paper_example.mcap           prove from the log what the paper promises
   bipform plot runs/paper_example.mcap --out figs  figures like the paper's Figs 4-7
+  bipform recover runs/x.mcap --out fixed.mcap     a killed run's log, readable by every tool
 
 across hosts (see docs_across_hosts.md):
   bipform router -l tcp/0.0.0.0:7447               a Zenoh router, if peers cannot meet
@@ -96,7 +97,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--leader", choices=["ramp", "circle"], default="ramp")
     g.add_argument("--law", choices=["state", "output"], default="state")
-    g.add_argument("--steps", type=int, default=200)
+    g.add_argument(
+        "--steps",
+        type=positive_int,
+        default=None,
+        help="run length (default: chosen from the certificate, so the formation converges "
+        "within the run; the scenario's description says how)",
+    )
     g.add_argument("--out", "-o", help="file to write (default: stdout)")
 
     f = sub.add_parser("fmus", help="FMU tools (build)")
@@ -277,6 +284,12 @@ def _parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("verify", help="verify a recorded MCAP log", add_help=False)
     v.add_argument("rest", nargs=argparse.REMAINDER)
+    rc = sub.add_parser(
+        "recover",
+        help="rewrite the readable part of a truncated log as a complete one",
+        add_help=False,
+    )
+    rc.add_argument("rest", nargs=argparse.REMAINDER)
     pl = sub.add_parser("plot", help="plot a recorded MCAP log (paper's Figs 4-7)", add_help=False)
     pl.add_argument("rest", nargs=argparse.REMAINDER)
 
@@ -300,6 +313,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("router", "bipform.orchestrator.transports.router:router_main"),
         ("plant-host", "bipform.orchestrator.plants.host:plant_host_main"),
         ("verify", "bipform.orchestrator.log.verify:verify_main"),
+        ("recover", "bipform.orchestrator.log.recover:recover_main"),
         ("plot", "bipform.orchestrator.log.plot:plot_main"),
         ("fmus inspect", "bipform.orchestrator.plants.thirdparty:inspect_main"),
     ):
@@ -469,7 +483,10 @@ def _generate(args: argparse.Namespace) -> int:
     text = "# " + sc.description + "\n" + scenario_to_toml(sc)
     if args.out:
         Path(args.out).write_text(text, encoding="utf-8")
-        print(f"wrote {args.out}: {sc.N} followers, {len(sc.links)} links", file=sys.stderr)
+        print(
+            f"wrote {args.out}: {sc.N} followers, {len(sc.links)} links, {sc.run.steps} steps",
+            file=sys.stderr,
+        )
     else:
         sys.stdout.write(text)
     return 0

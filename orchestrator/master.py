@@ -42,7 +42,7 @@ from ..agents.control.model import Law, Scenario
 from ..errors import BipformError
 from . import scratch
 from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord
-from .plants.fmu import FmuPlant, Plant, PlantBatch, fmu_variables
+from .plants.fmu import FmuPlant, Plant, PlantBatch, fmu_variables, read_fmu_description
 from .transport import AgentReply, ControllerTransport, LocalTransport, RunSetup
 
 __all__ = [
@@ -223,8 +223,10 @@ def third_party_plant(
 
     ref = f.fmu
     path = Path(ref.path)
-    if not path.is_file():
-        raise BipformError(f"follower {f.name}: FMU file not found: {path}")
+    try:
+        read_fmu_description(path)
+    except ValueError as exc:
+        raise BipformError(f"follower {f.name}: {exc}") from None
     if infos is not None:
         with zipfile.ZipFile(path) as z:
             xml = z.read("modelDescription.xml").decode("utf-8")

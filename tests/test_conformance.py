@@ -194,6 +194,7 @@ def test_minimal_agent_speaking_version_2_is_refused_naming_both_versions(tmp_pa
     endpoint = free_endpoint()
     key_file = tmp_path / "run.key"
     key_file.write_text(SECRET.hex())
+    key_file.chmod(0o600)  # agents refuse a key file others may read
     agent = subprocess.Popen(
         [sys.executable, str(MINIMAL), "--run", run_id, "--agent", "2", "--connect", endpoint]
         + ["--key-file", str(key_file), "--protocol-version", "2", "--join-timeout", "10"],
@@ -236,6 +237,7 @@ def test_an_orchestrator_of_version_2_is_refused_by_either_agent(which, tmp_path
     endpoint = free_endpoint()
     key_file = tmp_path / "run.key"
     key_file.write_text(SECRET.hex())
+    key_file.chmod(0o600)  # agents refuse a key file others may read
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))

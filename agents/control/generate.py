@@ -7,9 +7,12 @@ every eigenvalue phi of ``mu Lbar`` (graphs with cycles have phi off 1, ERRATA.m
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 
-from .design import DesignError, design
+from .design import Design, DesignError, design
 from .model import (
     DesignSettings,
     Follower,
@@ -22,7 +25,11 @@ from .model import (
     frozen_array,
 )
 
-__all__ = ["generate_scenario", "PLANT_KINDS"]
+__all__ = ["generate_scenario", "steps_to_converge", "PLANT_KINDS", "CONVERGED_BELOW"]
+
+#: the formation error a generated scenario's steps reach: a thousandth of ``bipform
+#: verify``'s default bound (1e-6), so the run ends verified with room to spare
+CONVERGED_BELOW = 1e-9
 
 PLANT_KINDS = ("vehicle", "lagged", "feedthrough")
 
@@ -59,6 +66,35 @@ def _plant(kind: str, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     return A, B, C, D
 
 
+def steps_to_converge(
+    scenario: Scenario, dsg: Design, *, below: float = CONVERGED_BELOW, limit: int = 20000
+) -> tuple[int, str]:
+    """Steps after which the formation error stays below ``below``, with a 20 % margin.
+
+    The certificate's slowest mode rho bounds the decay (|e(k)| ~ rho^k, times a polynomial
+    factor for repeated modes); the reference simulation (27)/(62) is run for twice the
+    rho^k estimate to find the step k* after which max_i |e_i(k)| stays below ``below``.
+    Returns (steps, the reason in words); steps = 1.2 k* rounded up to 50 (at least 100).
+    """
+    from .refsim import simulate
+
+    rho = float(dsg.slowest_mode)
+    guess = math.log(below) / math.log(rho) if 0.0 < rho < 1.0 else limit / 2
+    K = int(min(limit, max(200, 2 * guess + 100)))
+    me = simulate(
+        dataclasses.replace(scenario, run=dataclasses.replace(scenario.run, steps=K)), dsg
+    ).max_error()
+    above = np.flatnonzero(~(me < below))
+    if above.size and above[-1] == K - 1:
+        return K, f"max_i |e_i| still >= {below:g} after {K} steps (slowest mode {rho:.4g})"
+    k_star = int(above[-1]) + 1 if above.size else 0
+    steps = max(100, int(math.ceil(1.2 * k_star / 50.0)) * 50)
+    return steps, (
+        f"slowest mode {rho:.4g}; the reference simulation's max_i |e_i| < {below:g} from step "
+        f"{k_star}, plus 20 %"
+    )
+
+
 def generate_scenario(
     N: int,
     seed: int = 0,
@@ -69,7 +105,7 @@ def generate_scenario(
     feedthrough: int = 0,
     leader: str = "ramp",
     law: str = "state",
-    steps: int = 200,
+    steps: int | None = None,
     Ts: float = 0.1,
 ) -> Scenario:
     """A random structurally balanced scenario with N followers.
@@ -83,6 +119,8 @@ def generate_scenario(
     kinds : plant kinds drawn from (``"vehicle"`` n=4, ``"lagged"`` n=6).
     feedthrough : how many agents get a ``"feedthrough"`` plant with D != 0 (n=2).
     leader : ``"ramp"`` (the paper's constant-velocity leader) or ``"circle"`` (rotation).
+    steps : run length; None (default): chosen from the certificate by
+        :func:`steps_to_converge` (the description says how).
     """
     if N < 1:
         raise ValueError(f"N: expected at least 1 agent, got {N}")
@@ -171,10 +209,19 @@ def generate_scenario(
             run=RunSettings(steps=steps, Ts=Ts, law=law),  # type: ignore[arg-type]
         )
         try:
-            if design(sc).ok:
-                return sc
+            dsg = design(sc)
         except DesignError:
-            pass
+            continue
+        if not dsg.ok:
+            continue
+        if steps is not None:
+            return sc
+        K, why = steps_to_converge(sc, dsg)
+        return dataclasses.replace(
+            sc,
+            description=f"{sc.description}; {K} steps: {why}",
+            run=RunSettings(steps=K, Ts=Ts, law=law),  # type: ignore[arg-type]
+        )
     raise DesignError(
         f"generated scenario N={N} seed={seed}: no observer weight passes the certificate"
     )

@@ -114,13 +114,28 @@ def build_parser(prog: str = "bipform agent") -> argparse.ArgumentParser:
 def load_secret(key_file: str | os.PathLike[str] | None) -> bytes:
     """The run secret from ``key_file`` (hex), else from ``$BIPFORM_SECRET``.
 
-    Raises ValueError (usage: no secret, not hex) or BipformError (unreadable file)."""
+    Raises ValueError (usage: no secret, not hex) or BipformError (unreadable or binary file,
+    or a file that group or others may read: refused, as ssh refuses such a private key)."""
     if key_file is not None:
         path = Path(key_file)
         try:
-            text = path.read_text(encoding="ascii")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise BipformError(f"--key-file {path}: {exc}") from exc
+            st = path.stat()
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise BipformError(f"--key-file {path}: cannot read: {exc.strerror or exc}") from None
+        if os.name == "posix" and st.st_mode & 0o077:
+            raise BipformError(
+                f"--key-file {path}: permissions {st.st_mode & 0o777:04o} are too open: the run "
+                f"secret must be readable by its owner only (chmod 600 {path}); refused, as "
+                "ssh refuses such a key"
+            )
+        try:
+            text = raw.decode("ascii")
+        except UnicodeDecodeError as exc:
+            raise BipformError(
+                f"--key-file {path}: not a key file: expected the run secret as hex text, "
+                f"found binary data (byte {exc.start} is 0x{raw[exc.start]:02x})"
+            ) from None
         return secret_from_hex(text, source=f"--key-file {path}")
     env = os.environ.get(SECRET_ENV)
     if env is None:

@@ -1108,6 +1108,13 @@ def _check_transport(c: _Ctx) -> Check:
 def _check_integrity(c: _Ctx) -> Check:
     bad = list(c.log.integrity)
     bad += [p for p in c.log.problems if "CRC" in p or "crc" in p]
+    rec = c.log.metadata.get("bipform.recovered")
+    if rec is not None:
+        bad.append(
+            f"rewritten by bipform recover from {rec.get('source', '?')}"
+            + (f" ({rec['problems']})" if rec.get("problems") else "")
+            + ": its bytes are not the run's own"
+        )
     if bad:
         return Check("integrity", False, f"{len(bad)} problems", "; ".join(bad[:4]))
     return Check("integrity", True, "CRCs match, metadata parses")

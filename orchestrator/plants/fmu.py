@@ -38,7 +38,7 @@ import numpy as np
 from ...errors import ParticipantError
 from .. import scratch
 
-__all__ = ["Plant", "FmuPlant", "PlantBatch", "fmu_variables"]
+__all__ = ["Plant", "FmuPlant", "PlantBatch", "fmu_variables", "read_fmu_description"]
 
 _STATUS = ["OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING"]
 
@@ -105,6 +105,46 @@ def fmu_variables(md, role: str, count: int) -> list[str]:
     return [f"{role}[{j}]" for j in range(1, count + 1)]
 
 
+def read_fmu_description(path: str | os.PathLike[str]) -> Any:
+    """fmpy's model description of the FMU at ``path``, after checking it is an FMU.
+
+    Raises ValueError naming the file and what is wrong with it: not a file, not a zip
+    archive, no ``modelDescription.xml`` (with what the archive holds instead), a
+    modelDescription.xml fmpy cannot read or without an FMI 2.0 / 3.0 ``fmiVersion``.
+    """
+    import zipfile
+
+    import fmpy
+
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"FMU file not found: {p}")
+    if not zipfile.is_zipfile(p):
+        raise ValueError(f"{p}: not an FMU (an FMU is a zip archive; this file is not one)")
+    try:
+        with zipfile.ZipFile(p) as z:
+            names = z.namelist()
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{p}: not a readable FMU archive: {exc}") from None
+    if "modelDescription.xml" not in names:
+        held = ", ".join(names[:4]) + (f" (+{len(names) - 4})" if len(names) > 4 else "")
+        raise ValueError(
+            f"{p}: not an FMU: the archive has no modelDescription.xml (it holds "
+            f"{held or 'nothing'})"
+        )
+    try:
+        md = fmpy.read_model_description(str(p), validate=False)
+    except Exception as exc:  # noqa: BLE001 - fmpy raises bare Exception types for bad XML
+        raise ValueError(f"{p}: modelDescription.xml cannot be read: {exc}") from None
+    version = getattr(md, "fmiVersion", None)
+    if not isinstance(version, str) or not version.startswith(("2.", "3.")):
+        raise ValueError(
+            f"{p}: modelDescription.xml is not an FMI 2.0 or 3.0 model description "
+            f"(fmiVersion {version!r})"
+        )
+    return md
+
+
 class FmuPlant:
     """One FMU (FMI 2.0 or 3.0 Co-Simulation) as a lock-step plant.
 
@@ -132,8 +172,6 @@ class FmuPlant:
         start_values: dict[str, float] | None = None,
         has_feedthrough: bool = True,
     ) -> None:
-        import fmpy
-
         self.path = Path(path)
         self.name = name
         self.Ts = float(Ts)
@@ -141,11 +179,9 @@ class FmuPlant:
         self._start_values = dict(start_values or {})
         self._log: deque[str] = deque(maxlen=50)
         try:
-            self.md = fmpy.read_model_description(str(self.path), validate=False)
-        except Exception as exc:  # fmpy raises bare Exception types for broken archives
-            raise ParticipantError(
-                f"{name}: cannot read FMU {self.path}: {exc}", participant=name
-            ) from None
+            self.md = read_fmu_description(self.path)
+        except ValueError as exc:
+            raise ParticipantError(f"{name}: {exc}", participant=name) from None
         self.fmi3 = self.md.fmiVersion.startswith("3")
         if self.md.coSimulation is None:
             raise ParticipantError(

@@ -59,6 +59,7 @@ from ...agents.control.identify import (
 )
 from ...agents.control.model import Follower, Scenario, frozen_array
 from ...errors import BipformError, ParticipantError
+from .fmu import read_fmu_description
 
 if TYPE_CHECKING:
     from .fmu import FmuPlant
@@ -307,11 +308,11 @@ def inspect_fmu(path: str | Path, *, load: bool = True) -> FmuInspection:
     if not path.is_file():
         raise ThirdPartyFmuError(f"FMU file not found: {path}")
     try:
-        md = fmpy.read_model_description(str(path), validate=False)
+        md = read_fmu_description(path)
         with zipfile.ZipFile(path) as z:
             names = z.namelist()
-    except Exception as exc:  # fmpy raises bare Exception types for broken archives
-        raise ThirdPartyFmuError(f"{path.name}: not a readable FMU: {exc}") from None
+    except (ValueError, OSError, zipfile.BadZipFile) as exc:
+        raise ThirdPartyFmuError(str(exc)) from None
     if (md.generationTool or "").lower().startswith("pythonfmu"):
         pythonfmu_exit_guard()
     fmi3 = md.fmiVersion.startswith("3")

@@ -675,6 +675,7 @@ class ZenohTransport:
         """Write the key file; print the command of every process on another host."""
         path = self._key_file or (self._tmpdir() / "run.key")
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        os.fchmod(fd, 0o600)  # an existing file keeps its mode through O_CREAT: set it
         with os.fdopen(fd, "w") as f:
             f.write(self._secret.hex() + "\n")
         self.key_file = path
