@@ -25,7 +25,7 @@ demo: $(VENV)/.stamp-test
 	$(BIP) demo
 
 test: $(VENV)/.stamp-test
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest --durations=15 $(PYTEST_ARGS)
 
 lint: $(VENV)/.stamp-test
 	$(VENV)/bin/ruff check bipform agents orchestrator fmus tests

@@ -327,6 +327,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return int(getattr(importlib.import_module(mod), fn)(args0[len(words) :]))
             except BrokenPipeError:  # output piped into head & co.
                 return 0
+            except SystemExit as exc:  # a delegated parser's usage error: exit 2
+                return exc.code if isinstance(exc.code, int) else 2
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:

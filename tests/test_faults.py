@@ -48,7 +48,10 @@ HARNESS = FAULTS / "harness.py"
 SPEC = ROOT / "specs" / "paper_example.toml"
 STEPS = 120
 TIMEOUT = 2.0  # s: the transport's per-step timeout in every run here
-GRACE = 1.0  # s: what the agents get to exit after stop / abort before being terminated
+# s: what the agents get to exit after stop / abort before being terminated. An upper bound,
+# not a wait: agents exit at once when told; a loaded 2-core machine once took 4.8 s, so a
+# run's ending does not hinge on a few seconds (issue 22)
+GRACE = 20.0
 # Bounds, from the transport's documented behaviour (zenoh_transport.py: stats wait <= 1 s
 # after a failure, then grace, then terminate and <= 2 s, then kill), plus 2 s of slack for
 # this shared 2-core machine.

@@ -345,7 +345,7 @@ class McapLogger:
         runs, and handing every step to a thread only adds GIL hand-offs. ``finish`` waits
         for the thread first; an error in it surfaces at the next call. A crash loses the
         open chunk and at most the two closed chunks not yet written.
-    atomic : write to ``<path>.<pid>.partial`` in the same folder and rename it to ``path``
+    atomic : write to ``<path>.<pid>-<random>.partial`` in the same folder and rename it to ``path``
         when the log is finished (also after a failed run), so ``path`` never holds a log
         being written or two runs' bytes. A killed process leaves the ``.partial`` file, which
         reads like any truncated log.
@@ -453,7 +453,8 @@ class McapLogger:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         target = self.path
         if self.atomic:
-            target = self._partial = self.path.with_name(f"{self.path.name}.{os.getpid()}.partial")
+            token = f"{os.getpid()}-{os.urandom(3).hex()}"
+            target = self._partial = self.path.with_name(f"{self.path.name}.{token}.partial")
         try:
             self._file = open(target, "wb")  # noqa: SIM115 - closed in finish()
         except OSError as exc:

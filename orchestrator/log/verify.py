@@ -1139,6 +1139,10 @@ _CHECKS: dict[str, Callable[[_Ctx], Check]] = {
 }
 
 
+#: the checks that still run on a file that fails its integrity check
+_FRAMING_CHECKS = frozenset({"integrity", "completeness", "run_status"})
+
+
 def verify_data(
     log: LogData,
     *,
@@ -1164,7 +1168,22 @@ def verify_data(
             run={},
         )
     checks = []
+    # A file whose CRCs or embedded documents are broken was changed after it was
+    # written: its content proves nothing, so only the checks on its framing run.
+    damaged = bool(log.integrity)
     for name, fn in _CHECKS.items():
+        if damaged and name not in _FRAMING_CHECKS:
+            checks.append(
+                Check(
+                    name,
+                    False,
+                    "not checked",
+                    "the file fails its integrity check; bipform recover rewrites its "
+                    "readable part",
+                    skipped=True,
+                )
+            )
+            continue
         try:
             chk = fn(c)
         except _Unavailable as exc:

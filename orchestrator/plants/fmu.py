@@ -132,16 +132,23 @@ def read_fmu_description(path: str | os.PathLike[str]) -> Any:
             f"{p}: not an FMU: the archive has no modelDescription.xml (it holds "
             f"{held or 'nothing'})"
         )
+    from xml.etree import ElementTree
+
+    try:
+        with zipfile.ZipFile(p) as z:
+            root = ElementTree.fromstring(z.read("modelDescription.xml"))
+    except (OSError, zipfile.BadZipFile, ElementTree.ParseError) as exc:
+        raise ValueError(f"{p}: modelDescription.xml is not readable XML: {exc}") from None
+    version = root.get("fmiVersion")
+    if root.tag != "fmiModelDescription" or not (version or "").startswith(("2.", "3.")):
+        raise ValueError(
+            f"{p}: modelDescription.xml is not an FMI 2.0 or 3.0 model description "
+            f"(<{root.tag}> with fmiVersion {version!r})"
+        )
     try:
         md = fmpy.read_model_description(str(p), validate=False)
     except Exception as exc:  # noqa: BLE001 - fmpy raises bare Exception types for bad XML
         raise ValueError(f"{p}: modelDescription.xml cannot be read: {exc}") from None
-    version = getattr(md, "fmiVersion", None)
-    if not isinstance(version, str) or not version.startswith(("2.", "3.")):
-        raise ValueError(
-            f"{p}: modelDescription.xml is not an FMI 2.0 or 3.0 model description "
-            f"(fmiVersion {version!r})"
-        )
     return md
 
 

@@ -232,7 +232,7 @@ class ZenohTransport:
         agent_config: str | os.PathLike[str] | None = None,
         timeout: float | None = None,
         join_timeout: float | None = None,
-        grace: float = 3.0,
+        grace: float = 10.0,
         multicast_scouting: bool | None = None,
         on_command: Callable[[str], None] | None = None,
         key_file: str | os.PathLike[str] | None = None,
