@@ -60,10 +60,10 @@ def _wait_for(pred, bound: float, what: str, poll: float = 0.1):
 
 @pytest.fixture(scope="module")
 def small_scenario():
-    """One follower, a handful of steps: the smallest complete log the project writes."""
+    """One follower, 60 steps (it converges): a small complete log that verifies."""
     from bipform.agents.control.generate import generate_scenario
 
-    return generate_scenario(1, 0, steps=4)
+    return generate_scenario(1, 0, steps=60)
 
 
 # -- numbers on the command line --------------------------------------------------------------
@@ -149,7 +149,7 @@ def test_two_runs_finishing_on_one_name_keep_both_logs(tmp_path, small_scenario)
         lg.finish(RunResult("ok", steps))
     a, b = (lg.final_path for lg, _ in loggers)
     assert a == path and b == tmp_path / "same-run-b.mcap"
-    for p, run_id, steps in ((a, "run-a", 4), (b, "run-b", 3)):
+    for p, run_id, steps in ((a, "run-a", 6), (b, "run-b", 3)):
         log = read_log(p)
         assert not log.truncated and log.run["run_id"] == run_id
         assert log.complete_steps() == steps and log.result["completed"] == steps
@@ -420,3 +420,249 @@ def test_readme_scenario_names_resolve_in_an_empty_folder(tmp_path, monkeypatch,
     (tmp_path / "specs" / "paper_example.toml").write_text("# mine")
     assert resolve_spec("specs/paper_example.toml") == "specs/paper_example.toml"  # a user's own
     load_scenario(got)  # the shipped file is the scenario
+
+
+# -- whole runs through the command line ------------------------------------------------------
+
+
+def _env(tmp: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    env["TMPDIR"] = str(tmp)  # the run's scratch folders land here, where the test looks
+    return env
+
+
+def _scratch_left(tmp: Path) -> list[str]:
+    return sorted(p.name for p in tmp.iterdir() if p.name.startswith(("bipform-run-", "bipform-")))
+
+
+def _processes_naming(text: str) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd and int(d.name) != os.getpid():
+            out.append(int(d.name))
+    return out
+
+
+@pytest.mark.fmu
+def test_cli_refuses_to_overwrite_a_log_and_leaves_nothing_behind(tmp_path):
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    out = tmp_path / "runs" / "x.mcap"
+    base = ["run", str(SPEC), "--transport", "local", "--steps", "5", "--no-progress"]
+    base += ["--fmu-dir", str(tmp_path / "fmus"), "--out", str(out)]
+    first = _bipform(*base, "--run-id", "first-1", env=_env(tmp))
+    assert first.returncode == 0, first.stderr
+    assert f"log: {out}" in first.stdout
+    before = out.read_bytes()
+    second = _bipform(*base, "--run-id", "second-1", env=_env(tmp))
+    assert second.returncode == 2
+    assert f"error: {out}: a log of that name exists: --overwrite replaces it" in second.stderr
+    assert out.read_bytes() == before
+    third = _bipform(*base, "--run-id", "third-1", "--overwrite", env=_env(tmp))
+    assert third.returncode == 0, third.stderr
+    assert read_log(out).run["run_id"] == "third-1"
+    assert sorted(p.name for p in out.parent.iterdir()) == ["x.mcap"]  # no .partial left
+    assert _scratch_left(tmp) == []  # unpacked FMUs and keys: removed
+
+
+@pytest.mark.zenoh
+@pytest.mark.fmu
+@pytest.mark.slow
+def test_sigterm_ends_a_run_like_ctrl_c(tmp_path):
+    """kill / systemd / a container runtime: the controllers are stopped, the log is finished
+    with its result record, the error line names the signal and the step, nothing is left."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    run_id = f"sigterm-{os.getpid()}-{time.monotonic_ns() % 10**6}"
+    out = tmp_path / "sig.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bipform.orchestrator.cli", "run", str(SPEC), "--steps", "1000000"]
+        + ["--out", str(out), "--run-id", run_id, "--no-progress"]
+        + ["--fmu-dir", str(tmp_path / "fmus")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(tmp),
+    )
+    try:
+
+        def stepping() -> bool:
+            parts = list(tmp_path.glob("sig.mcap.*.partial"))
+            return bool(parts) and read_log(parts[0]).complete_steps() >= 5
+
+        _wait_for(stepping, 240, "the run to log its first steps")
+        agents = _processes_naming(run_id)
+        assert agents, "no agent process found for the run"
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 1, stderr
+    m = re.search(r"error: terminated by SIGTERM at step (\d+)", stderr)
+    assert m, stderr
+    assert "status: interrupted" in stdout and f"log: {out}" in stdout
+    log = read_log(out)
+    assert not log.truncated and log.result is not None
+    assert log.result["status"] == "interrupted" and "SIGTERM" in log.result["error"]
+    assert log.complete_steps() == log.result["completed"] == int(m.group(1))
+    _wait_for(lambda: not _processes_naming(run_id), 60, "the agent processes to exit")
+    assert _scratch_left(tmp) == []
+
+
+def _mount_tmpfs(where: Path, size: str) -> bool:
+    if os.geteuid() != 0:
+        return False
+    where.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)])
+    return r.returncode == 0
+
+
+@pytest.mark.fmu
+@pytest.mark.slow
+@pytest.mark.parametrize("limit", ["tmpfs", "rlimit"])
+def test_a_full_disk_is_named_with_the_step_and_what_is_readable(tmp_path, limit):
+    """A real limit: a 512 KiB tmpfs (as root), or RLIMIT_FSIZE (anyone). The run ends with
+    the summary, an error naming the log, the step and the readable steps; the log reads as a
+    truncated log and ``bipform recover`` makes it whole."""
+    import resource
+
+    fmus = tmp_path / "fmus"
+    build = _bipform("fmus", "build", str(SPEC), "--out", str(fmus))
+    assert build.returncode == 0, build.stderr
+    preexec = None
+    if limit == "tmpfs":
+        disk = tmp_path / "disk"
+        if not _mount_tmpfs(disk, "512k"):
+            pytest.skip("mounting a tmpfs needs root")
+    else:
+        disk = tmp_path / "disk"
+        disk.mkdir()
+        cap = 512 * 1024
+
+        def preexec():  # a file may not grow beyond 512 KiB; EFBIG instead of SIGXFSZ
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+            resource.setrlimit(resource.RLIMIT_FSIZE, (cap, cap))
+
+    out = disk / "full.mcap"
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "bipform.orchestrator.cli", "run", str(SPEC)]
+            + ["--transport", "local", "--steps", "1000000", "--no-progress"]
+            + ["--fmu-dir", str(fmus), "--out", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            preexec_fn=preexec,
+        )
+        assert r.returncode == 1, (r.stdout, r.stderr)
+        why = "No space left on device" if limit == "tmpfs" else "File too large"
+        m = re.search(
+            rf"error: {re.escape(str(out))}: cannot write step (\d+): {why} .*; steps 0\.\.(\d+) "
+            r"are on disk and readable \(bipform verify .*bipform recover",
+            r.stderr,
+        )
+        assert m, r.stderr
+        assert "Traceback" not in r.stderr
+        assert "steps completed:" in r.stdout and f"log: {out}" in r.stdout  # the summary
+        assert out.is_file() and not list(disk.glob("*.partial"))
+        log = read_log(out)
+        readable = int(m.group(2)) + 1
+        assert log.truncated and log.complete_steps() >= readable > 0
+        rep = verify_log(out)
+        assert not rep.ok and "bipform recover" in rep["completeness"].detail
+        fixed = recover_log(out, tmp_path / "fixed.mcap")  # written outside the full disk
+        assert fixed.steps >= readable
+    finally:
+        if limit == "tmpfs":
+            subprocess.run(["umount", str(disk)])
+
+
+@pytest.mark.slow
+@pytest.mark.fmu
+@pytest.mark.zenoh
+@pytest.mark.timeout(1800)
+def test_the_installed_wheel_runs_the_demo_in_an_empty_folder(tmp_path):
+    """Build the wheel from the repository's files, install it into a fresh venv (no index:
+    the dependencies come from the test environment's site-packages), run ``bipform demo``
+    in an empty folder: the shipped scenarios are found, both runs verify."""
+    import sysconfig
+
+    src = tmp_path / "src"
+    files = subprocess.run(
+        ["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True
+    ).stdout.split(b"\0")
+    for name in filter(None, files):
+        dst = src / name.decode()
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if (ROOT / name.decode()).is_file():
+            dst.write_bytes((ROOT / name.decode()).read_bytes())
+    dist = tmp_path / "dist"
+    w = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index"]
+        + ["-w", str(dist), str(src)],
+        capture_output=True,
+        text=True,
+    )
+    if w.returncode != 0 and "No module named" in w.stderr:
+        pytest.skip(f"cannot build a wheel here: {w.stderr.strip().splitlines()[-1]}")
+    assert w.returncode == 0, w.stderr
+    (wheel,) = dist.glob("bipform-*.whl")
+    with zipfile.ZipFile(wheel) as z:
+        names = set(z.namelist())
+    assert "bipform/specs/paper_example.toml" in names
+    assert "bipform/fmus/c/plant_common.c" in names
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    vpy = venv / "bin" / "python"
+    site = subprocess.run(
+        [str(vpy), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    # the dependencies: the test environment's site-packages as a plain path entry (its own
+    # .pth files, among them the editable bipform, are not processed from there)
+    Path(site, "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    inst = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "--target", site]
+        + [str(wheel)],
+        capture_output=True,
+        text=True,
+    )
+    assert inst.returncode == 0, inst.stderr
+    shutil_which = venv / "bin" / "bipform"
+    shutil_which.write_text(
+        f"#!{vpy}\nimport sys\nfrom bipform.orchestrator.cli import main\nsys.exit(main())\n"
+    )
+    shutil_which.chmod(0o755)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    where = subprocess.run(
+        [str(vpy), "-c", "import bipform, sys; print(bipform.__file__)"],
+        cwd=empty,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    assert where.startswith(site), where  # the wheel's bipform, not the repository's
+    env = dict(os.environ, PATH=f"{venv / 'bin'}:{os.environ.get('PATH', '')}")
+    demo = subprocess.run(
+        [str(venv / "bin" / "bipform"), "demo"],
+        cwd=empty,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=1500,
+    )
+    assert demo.returncode == 0, (demo.stdout[-3000:], demo.stderr[-3000:])
+    assert demo.stdout.count("verdict: PASS") == 2, demo.stdout[-3000:]
+    assert (empty / "runs" / "paper_example.mcap").is_file()
+    assert (empty / "runs" / "paper_example_output.mcap").is_file()

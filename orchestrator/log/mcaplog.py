@@ -383,6 +383,7 @@ class McapLogger:
         self.overwrite = overwrite
         self._partial: Path | None = None
         self._failed: BaseException | None = None  # a write failed: the file is left alone
+        self._reported = False  # ... and step_complete raised it
         self._on_disk = 0  # steps 0.._on_disk-1 are in complete chunks on disk
         self.chunk_size = int(chunk_size)
         self.compression = compression
@@ -592,14 +593,17 @@ class McapLogger:
             exc = self._thread_error
             if isinstance(exc, OSError):
                 self._failed = exc
+                self._reported = True
                 raise self._write_failure(exc, k)
             raise LogError(f"{self.path}: the writer thread failed: {exc}")
         if self._failed is not None:
+            self._reported = True
             raise self._write_failure(self._failed, k)
         try:
             self._write_step(k, rec)
         except OSError as exc:
             self._failed = exc
+            self._reported = True
             raise self._write_failure(exc, k) from None
 
     def _write_failure(self, exc: BaseException, k: int | None) -> LogError:
@@ -769,7 +773,9 @@ class McapLogger:
         if self._failed is not None:
             self._close_file()
             self._publish()
-            raise self._write_failure(self._failed, None)
+            if not self._reported:  # the run's error names it already otherwise
+                raise self._write_failure(self._failed, None)
+            return
         try:
             self._writer.close_chunk()
             self._writer.add_metadata(
