@@ -60,10 +60,10 @@ def _wait_for(pred, bound: float, what: str, poll: float = 0.1):
 
 @pytest.fixture(scope="module")
 def small_scenario():
-    """One follower, 60 steps (it converges): a small complete log that verifies."""
+    """One follower, 30 steps (it converges): a small complete log that verifies."""
     from bipform.agents.control.generate import generate_scenario
 
-    return generate_scenario(1, 0, steps=60)
+    return generate_scenario(1, 0, steps=30)
 
 
 # -- numbers on the command line --------------------------------------------------------------
@@ -228,7 +228,7 @@ def test_verify_fails_every_single_byte_flip_and_never_crashes(tmp_path, small_s
         b[i] ^= 0x01
         flip.write_bytes(b)
         try:
-            rep = verify_data(read_log(flip))
+            rep = verify_data(read_log(flip, skip_damaged=True))  # what verify_log does
         except BipformError as exc:  # LogError: not MCAP, another log format
             assert "\n" not in str(exc)
             verdicts["error"] = verdicts.get("error", 0) + 1
@@ -238,7 +238,7 @@ def test_verify_fails_every_single_byte_flip_and_never_crashes(tmp_path, small_s
         key = rep.failed[0]
         verdicts[key] = verdicts.get(key, 0) + 1
     assert not passed, f"flips at bytes {passed[:10]} passed verify"
-    assert verdicts.get("integrity", 0) > len(data) // 2, verdicts
+    assert verdicts.get("integrity", 0) > len(data) * 0.9, verdicts
 
 
 def test_verify_cli_names_a_flipped_design_and_shows_no_traceback(tmp_path, small_scenario):

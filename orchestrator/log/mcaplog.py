@@ -1241,13 +1241,15 @@ def _decode_record(body: bytes) -> Iterator[Any]:
         yield rec
 
 
-def read_log(path: str | os.PathLike[str]) -> LogData:
+def read_log(path: str | os.PathLike[str], *, skip_damaged: bool = False) -> LogData:
     """Read a bipform MCAP log, complete or truncated.
 
     The file is read sequentially (no summary needed); reading stops at the first
     incomplete record. A chunk that fails to decompress or to pass its CRC is skipped and
-    named in ``problems``. Raises :class:`LogError` only when the file cannot be opened or
-    is not MCAP at all.
+    named in ``problems``. ``skip_damaged``: when the file's own CRCs (data section, summary)
+    say it was changed after it was written, read only its metadata and attachments, not
+    its chunks (``verify`` checks nothing else of such a file). Raises :class:`LogError`
+    only when the file cannot be opened or is not MCAP at all.
     """
     p = Path(path)
     try:
@@ -1274,12 +1276,16 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
     in_data = True
     bytes_read = framed[-1][2] if framed else min(len(data), len(_MAGIC))
 
+    integrity = check_integrity(data, framed, footer)
+    skip = frozenset({0x06, 0x03, 0x04}) if skip_damaged and integrity else frozenset()
     for opcode, start, end in framed:
         if opcode == _OP_DATA_END:
             in_data = False
             continue
         if opcode not in _DECODED or (not in_data and opcode not in (0x03, 0x04)):
             continue  # indexes, statistics; in the summary only schemas/channels matter
+        if opcode in skip:
+            continue
         try:
             decoded = list(_decode_record(data[start:end]))
         except Exception as exc:  # noqa: BLE001 - a corrupt record must not stop the reader
@@ -1362,7 +1368,6 @@ def read_log(path: str | os.PathLike[str]) -> LogData:
             schema_name=schemas[ch.schema_id].name if ch.schema_id in schemas else "",
             schema_encoding=schemas[ch.schema_id].encoding if ch.schema_id in schemas else "",
         )
-    integrity = check_integrity(data, framed, footer)
     for name, fields in (("bipform.design", ("json",)), ("bipform.result", ("stats",))):
         for key in fields:
             text = metadata.get(name, {}).get(key)

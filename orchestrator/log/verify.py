@@ -1140,7 +1140,7 @@ _CHECKS: dict[str, Callable[[_Ctx], Check]] = {
 
 
 #: the checks that still run on a file that fails its integrity check
-_FRAMING_CHECKS = frozenset({"integrity", "completeness", "run_status"})
+_FRAMING_CHECKS = frozenset({"integrity", "run_status"})
 
 
 def verify_data(
@@ -1169,7 +1169,8 @@ def verify_data(
         )
     checks = []
     # A file whose CRCs or embedded documents are broken was changed after it was
-    # written: its content proves nothing, so only the checks on its framing run.
+    # written: its content proves nothing, so only integrity and the run's own status
+    # are reported (bipform recover rewrites what is readable, to look at).
     damaged = bool(log.integrity)
     for name, fn in _CHECKS.items():
         if damaged and name not in _FRAMING_CHECKS:
@@ -1212,7 +1213,7 @@ def verify_log(path: str | os.PathLike[str], **options: Any) -> Report:
     (allowed excess of the decay rate over the slowest mode, 0.1), ``rel`` (design and
     replay, 1e-9), ``law_tol`` (consistency, derived signals, plant model, 1e-12).
     """
-    return verify_data(read_log(path), **options)
+    return verify_data(read_log(path, skip_damaged=True), **options)
 
 
 def verify_main(argv: Sequence[str] | None = None) -> int:
