@@ -31,7 +31,7 @@ typical session:
   bipform plot runs/paper_example.mcap --out figs  figures like the paper's Figs 4-7
   bipform recover runs/x.mcap --out fixed.mcap     a killed run's log, readable by every tool
 
-across hosts (see docs_across_hosts.md):
+across hosts (README.md, "Across hosts"):
   bipform router -l tcp/0.0.0.0:7447               a Zenoh router, if peers cannot meet
   bipform agent --run RUN --agent 1,2 -e ENDPOINT  controllers on another machine
   bipform plant-host --run RUN --participant NAME --fmu F.fmu -e ENDPOINT   an FMU there

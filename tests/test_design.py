@@ -69,7 +69,7 @@ def test_printed_gains_consistent_set_passes(specs_dir):
     for law in ("state", "output"):
         d = design(sc, law)
         assert d.ok, [c.label() for c in d.failures]
-        # K1 is pole placement at {0.22, 0.13} per axis (ERRATA.md)
+        # K1 is pole placement at {0.22, 0.13} per axis (specs/paper_notes.md)
         lam = np.sort(
             np.linalg.eigvals(sc.followers[0].A + sc.followers[0].B @ d.agents[0].K1).real
         )

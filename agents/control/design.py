@@ -12,7 +12,7 @@ Theorem 1 (state feedback, law (16)) and Theorem 2 (output feedback, law (50)):
 The certificate lists every spectral radius with pass/fail; the Kronecker observer error matrix
 ``I (x) S_r - (mu Lbar) (x) F H`` is checked directly and through the eigenvalues phi of
 ``mu Lbar`` (the Schur test of ``S_r - phi F H``), which also covers graphs with cycles
-(ERRATA.md: the Gershgorin argument alone does not).
+(specs/paper_notes.md: the Gershgorin argument alone does not).
 """
 
 from __future__ import annotations

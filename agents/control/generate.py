@@ -2,7 +2,7 @@
 
 Used by tests and benchmarks (``bipform scenario generate``). Every generated scenario
 passes its certificate: the observer weight R is raised until ``S_r - phi F H`` is Schur for
-every eigenvalue phi of ``mu Lbar`` (graphs with cycles have phi off 1, ERRATA.md).
+every eigenvalue phi of ``mu Lbar`` (graphs with cycles have phi off 1, specs/paper_notes.md).
 """
 
 from __future__ import annotations
