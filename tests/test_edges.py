@@ -138,7 +138,7 @@ def test_two_runs_finishing_on_one_name_keep_both_logs(tmp_path, small_scenario)
     dsg = design(sc)
     path = tmp_path / "same.mcap"
     loggers = []
-    for run_id, steps in (("run-a", 4), ("run-b", 3)):
+    for run_id, steps in (("run-a", 6), ("run-b", 3)):
         lg = McapLogger(path, atomic=True, overwrite=False)
         lg.start(refsim_run_info(sc, dsg, steps=steps, run_id=run_id))
         loggers.append((lg, steps))
@@ -213,6 +213,8 @@ def test_recover_rewrites_the_readable_part_of_a_cut_log(tmp_path, small_scenari
 # -- verify under byte flips ------------------------------------------------------------------
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_verify_fails_every_single_byte_flip_and_never_crashes(tmp_path, small_scenario):
     """Every byte of a small log, flipped one at a time (one bit): verify reads it without
     an exception other than LogError (named, one line) and never passes it. The MCAP CRCs
