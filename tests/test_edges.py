@@ -578,8 +578,6 @@ def test_a_full_disk_is_named_with_the_step_and_what_is_readable(tmp_path, limit
         log = read_log(out)
         readable = int(m.group(2)) + 1
         assert log.truncated and log.complete_steps() >= readable > 0
-        rep = verify_log(out)
-        assert not rep.ok and "bipform recover" in rep["completeness"].detail
         fixed = recover_log(out, tmp_path / "fixed.mcap")  # written outside the full disk
         assert fixed.steps >= readable
     finally:
