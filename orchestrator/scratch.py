@@ -49,7 +49,7 @@ def _alive(pid: int) -> bool:
 def sweep_leftovers(tmp: str | os.PathLike[str] | None = None) -> list[Path]:
     """Remove the scratch folders of runs whose process no longer exists; returns them."""
     base = Path(tmp if tmp is not None else tempfile.gettempdir())
-    removed = []
+    removed: list[Path] = []
     try:
         entries = list(base.iterdir())
     except OSError:

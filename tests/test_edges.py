@@ -9,11 +9,9 @@ scenarios shipped with the package.
 from __future__ import annotations
 
 import io
-import json
 import os
 import re
 import signal
-import stat
 import subprocess
 import sys
 import tempfile
@@ -23,16 +21,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from bipform.errors import BipformError
 from bipform.orchestrator import scratch
 from bipform.orchestrator.cli import main as cli_main
 from bipform.orchestrator.cli import resolve_spec
 from bipform.orchestrator.log.mcaplog import McapLogger, read_log
 from bipform.orchestrator.log.recover import recover_log
-from bipform.orchestrator.log.testing import truncate_log, write_refsim_log
+from bipform.orchestrator.log.testing import write_refsim_log
 from bipform.orchestrator.log.verify import verify_data, verify_log
 from bipform.orchestrator.spec import load_scenario
+
+from bipform.errors import BipformError
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = ROOT / "specs" / "paper_example.toml"
