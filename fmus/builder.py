@@ -290,7 +290,7 @@ def build_plant_fmu(
     FmuBuildError
         No C compiler found (``$CC``, else ``cc``/``gcc``/``clang``) or compilation failed.
     """
-    plant, sources, key = _keyed(A, B, C, D, x0, Ts, model_name, fmi_version, description)
+    plant, sources, key = _keyed((A, B, C, D, x0, Ts), model_name, fmi_version, description)
     fmi_version = _check_fmi_version(fmi_version)
     token = "{" + "-".join((key[0:8], key[8:12], key[12:16], key[16:20], key[20:32])) + "}"
 
@@ -466,20 +466,13 @@ def plant_fmu_key(
 ) -> str:
     """The SHA-256 (hex) of everything :func:`build_plant_fmu` builds an FMU from (matrices,
     sizes, names, FMI version, C sources, builder version): equal keys, identical FMUs."""
-    return _keyed(A, B, C, D, x0, Ts, model_name, fmi_version, description)[2]
+    return _keyed((A, B, C, D, x0, Ts), model_name, fmi_version, description)[2]
 
 
 def _keyed(
-    A: Any,
-    B: Any,
-    C: Any,
-    D: Any,
-    x0: Any,
-    Ts: float,
-    model_name: str,
-    fmi_version: int,
-    description: str,
+    matrices: tuple[Any, ...], model_name: str, fmi_version: int, description: str
 ) -> tuple[_Plant, dict[str, bytes], str]:
+    """Check the options; the plant, the C sources and the cache key of (A, B, C, D, x0, Ts)."""
     fmi_version = _check_fmi_version(fmi_version)
     if not isinstance(model_name, str) or not _MODEL_NAME_RE.fullmatch(model_name):
         raise ValueError(
@@ -488,7 +481,7 @@ def _keyed(
         )
     if not isinstance(description, str):
         raise ValueError(f"description must be a str, got {type(description).__name__}")
-    plant = _Plant.from_arrays(A, B, C, D, x0, Ts)
+    plant = _Plant.from_arrays(*matrices)
     sources = _source_files(fmi_version)
     return plant, sources, _cache_key(plant, model_name, fmi_version, description, sources)
 
