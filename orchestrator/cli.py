@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ..agents.peer.cli_common import add_zenoh_config_args
+from ..argtypes import nonnegative_float, nonnegative_int, positive_float, positive_int
 
 __all__ = ["main"]
 
@@ -31,8 +32,9 @@ typical session:
   bipform plot runs/paper_example.mcap --out figs  figures like the paper's Figs 4-7
   bipform foxglove-layout runs/paper_example.mcap -o layout.json   open the log in Foxglove
   bipform run specs/paper_example.toml --live      watch it live in Foxglove (ws://127.0.0.1:8765)
+  bipform recover runs/x.mcap --out fixed.mcap     a killed run's log, readable by every tool
 
-across hosts (see docs_across_hosts.md):
+across hosts (README.md, "Across hosts"):
   bipform router -l tcp/0.0.0.0:7447               a Zenoh router, if peers cannot meet
   bipform agent --run RUN --agent 1,2 -e ENDPOINT  controllers on another machine
   bipform plant-host --run RUN --participant NAME --fmu F.fmu -e ENDPOINT   an FMU there
@@ -77,7 +79,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     s.add_argument("spec")
     s.add_argument("--law", "--controller", dest="law", choices=["state", "output"])
-    s.add_argument("--steps", type=int)
+    s.add_argument("--steps", type=positive_int)
     s.add_argument("--force", action="store_true", help="simulate even if the certificate fails")
 
     sc = sub.add_parser("scenario", help="scenario tools (generate)")
@@ -88,13 +90,23 @@ def _parser() -> argparse.ArgumentParser:
         description="Generate a structurally balanced signed digraph with cycles, heterogeneous "
         "plants and offsets; the generated scenario passes its certificate.",
     )
-    g.add_argument("--agents", "-N", type=int, required=True, help="number of followers")
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--extra-links", type=float, default=1.0, help="extra links per agent (cycles)")
-    g.add_argument("--feedthrough", type=int, default=0, help="agents with D != 0 plants")
+    g.add_argument("--agents", "-N", type=positive_int, required=True, help="number of followers")
+    g.add_argument("--seed", type=nonnegative_int, default=0)
+    g.add_argument(
+        "--extra-links", type=nonnegative_float, default=1.0, help="extra links per agent (cycles)"
+    )
+    g.add_argument(
+        "--feedthrough", type=nonnegative_int, default=0, help="agents with D != 0 plants"
+    )
     g.add_argument("--leader", choices=["ramp", "circle"], default="ramp")
     g.add_argument("--law", choices=["state", "output"], default="state")
-    g.add_argument("--steps", type=int, default=200)
+    g.add_argument(
+        "--steps",
+        type=positive_int,
+        default=None,
+        help="run length (default: chosen from the certificate, so the formation converges "
+        "within the run; the scenario's description says how)",
+    )
     g.add_argument("--out", "-o", help="file to write (default: stdout)")
 
     f = sub.add_parser("fmus", help="FMU tools (build)")
@@ -122,13 +134,23 @@ def _parser() -> argparse.ArgumentParser:
         "Refuses to start when the certificate fails, unless --force.",
     )
     r.add_argument("spec")
-    r.add_argument("--out", "-o", help="MCAP log to write (default runs/<scenario>.mcap)")
+    r.add_argument(
+        "--out",
+        "-o",
+        help="MCAP log to write (default runs/<scenario>.mcap); written as OUT.<pid>.partial "
+        "and renamed when the run ends",
+    )
+    r.add_argument(
+        "--overwrite", action="store_true", help="replace the log if the file exists already"
+    )
     r.add_argument(
         "--key-file",
         help="where the run's key file goes (the run secret, hex, mode 0600; default: the log's "
         "path with .key): bipform verify --key FILE checks the log's seals with it",
     )
-    r.add_argument("--steps", type=int, help="number of steps (default: the spec's run.steps)")
+    r.add_argument(
+        "--steps", type=positive_int, help="number of steps (default: the spec's run.steps)"
+    )
     r.add_argument(
         "--controller",
         "--law",
@@ -151,7 +173,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--agents-per-process",
-        type=int,
+        type=positive_int,
         default=1,
         metavar="K",
         help="controller peers hosted per agent process (default 1)",
@@ -216,14 +238,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--join-timeout",
-        type=float,
+        type=positive_float,
         default=None,
         metavar="S",
         help="seconds for agents and plant hosts to join (default 60; 300 with other hosts)",
     )
     r.add_argument(
         "--timeout",
-        type=float,
+        type=positive_float,
         default=10.0,
         help="lock-step barrier timeout, seconds: the orchestrator's wait for every u_i(k) "
         "(always aborts; agent link timeouts, graph.link_timeout, must be shorter)",
@@ -293,6 +315,12 @@ def _parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("verify", help="verify a recorded MCAP log", add_help=False)
     v.add_argument("rest", nargs=argparse.REMAINDER)
+    rc = sub.add_parser(
+        "recover",
+        help="rewrite the readable part of a truncated log as a complete one",
+        add_help=False,
+    )
+    rc.add_argument("rest", nargs=argparse.REMAINDER)
     pl = sub.add_parser("plot", help="plot a recorded MCAP log (paper's Figs 4-7)", add_help=False)
     pl.add_argument("rest", nargs=argparse.REMAINDER)
     for name, text in (
@@ -326,6 +354,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("router", "bipform.orchestrator.transports.router:router_main"),
         ("plant-host", "bipform.orchestrator.plants.host:plant_host_main"),
         ("verify", "bipform.orchestrator.log.verify:verify_main"),
+        ("recover", "bipform.orchestrator.log.recover:recover_main"),
         ("plot", "bipform.orchestrator.log.plot:plot_main"),
         ("foxglove-layout", "bipform.orchestrator.log.layout:layout_main"),
         ("scene-png", "bipform.orchestrator.log.sceneplot:scene_png_main"),
@@ -341,6 +370,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return int(getattr(importlib.import_module(mod), fn)(args0[len(words) :]))
             except BrokenPipeError:  # output piped into head & co.
                 return 0
+            except SystemExit as exc:  # a delegated parser's usage error: exit 2
+                return exc.code if isinstance(exc.code, int) else 2
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:
@@ -371,7 +402,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
 
 
+def shipped_specs() -> Path:
+    """The example scenarios shipped with the package (``specs/`` of the source tree)."""
+    from importlib.resources import files
+
+    return Path(str(files("bipform.specs")))
+
+
+def resolve_spec(spec: str) -> str:
+    """``spec`` itself if it exists; else, for ``specs/NAME.toml``, ``NAME.toml`` or ``NAME``,
+    the scenario of that name shipped with the package (so README's examples work from an
+    installed package in any folder). Said on stderr when the shipped file is used."""
+    p = Path(spec)
+    if p.exists() or p.parent not in (Path("."), Path("specs")):
+        return spec
+    name = p.name if p.suffix == ".toml" else f"{p.name}.toml"
+    shipped = shipped_specs() / name
+    if not shipped.is_file():
+        return spec
+    print(f"{spec}: not here; using the scenario shipped with bipform: {shipped}", file=sys.stderr)
+    return str(shipped)
+
+
 def _dispatch(args: argparse.Namespace) -> int:
+    if isinstance(getattr(args, "spec", None), str):
+        args.spec = resolve_spec(args.spec)
     if args.command == "design":
         return _design(args)
     if args.command == "simulate":
@@ -473,7 +528,10 @@ def _generate(args: argparse.Namespace) -> int:
     text = "# " + sc.description + "\n" + scenario_to_toml(sc)
     if args.out:
         Path(args.out).write_text(text, encoding="utf-8")
-        print(f"wrote {args.out}: {sc.N} followers, {len(sc.links)} links", file=sys.stderr)
+        print(
+            f"wrote {args.out}: {sc.N} followers, {len(sc.links)} links, {sc.run.steps} steps",
+            file=sys.stderr,
+        )
     else:
         sys.stdout.write(text)
     return 0
@@ -582,6 +640,12 @@ def _inject_options(
     return text, agents
 
 
+def default_log_path(sc, law: str) -> Path:
+    """``runs/<scenario>.mcap`` (``runs/<scenario>_<law>.mcap`` for the other law)."""
+    suffix = "" if law == sc.run.law else f"_{law}"
+    return Path("runs") / f"{sc.name}{suffix}.mcap"
+
+
 def run_to_log(
     spec: str,
     out: str | None,
@@ -597,44 +661,60 @@ def run_to_log(
     progress=True,
     key_file=None,
     extra_observers=(),
+    overwrite=False,
 ):
     """Load, run with the sealing MCAP logger (and a progress bar), return (result, log path).
 
     The run secret is made here and written to ``key_file`` (default: the log's path with
     ``.key``, mode 0600) before the run starts; the log is sealed with it (``res.key_file``).
+    The log is written to a ``.partial`` file beside ``out`` and renamed at the end; an
+    existing ``out`` is refused (:class:`UsageError`) unless ``overwrite``. The returned path
+    is where the log went (``<stem>-<run id>.mcap`` if another run took ``out`` meanwhile).
     """
     from .log.mcaplog import McapLogger
     from .log.seal import write_key_file
     from .master import run
     from .progress import ProgressBar
 
+    bar = ProgressBar() if progress else None
+    if bar is not None:
+        bar.phase("load", f"loading {spec}")
     sc = load_resolved(spec)
     law = law or sc.run.law
-    if out is None:
-        suffix = "" if law == sc.run.law else f"_{law}"
-        out = str(Path("runs") / f"{sc.name}{suffix}.mcap")
+    out = str(default_log_path(sc, law) if out is None else out)
+    if Path(out).exists() and not overwrite:
+        raise UsageError(
+            f"{out}: a log of that name exists: --overwrite replaces it, --out names another file"
+        )
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     secret = os.urandom(32)
     key_path = Path(key_file) if key_file is not None else Path(out).with_suffix(".key")
     write_key_file(key_path, secret)
-    observers: list[Any] = [McapLogger(out, threaded=True, seal_secret=secret)]
-    if progress:
-        observers.append(ProgressBar())
+    logger = McapLogger(out, threaded=True, atomic=True, overwrite=overwrite, seal_secret=secret)
+    observers: list[Any] = [logger]
+    if bar is not None:
+        observers.append(bar)
     observers.extend(extra_observers)
-    res = run(
-        sc,
-        law=law,
-        steps=steps,
-        transport=transport,
-        observers=observers,
-        force=force,
-        fmi_version=fmi,
-        fmu_dir=fmu_dir,
-        run_id=run_id,
-        secret=secret,
-        timeout=timeout,
-        plant_factory=getattr(transport, "plant_factory", None),
-    )
+    try:
+        res = run(
+            sc,
+            law=law,
+            steps=steps,
+            transport=transport,
+            observers=observers,
+            force=force,
+            fmi_version=fmi,
+            fmu_dir=fmu_dir,
+            run_id=run_id,
+            secret=secret,
+            timeout=timeout,
+            plant_factory=getattr(transport, "plant_factory", None),
+            on_phase=None if bar is None else bar.phase,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    out = str(logger.final_path)
     res.log_path = out
     res.key_file = str(key_path)
     return res, out
@@ -678,21 +758,25 @@ def _live(args: argparse.Namespace):
 
 def _run(args: argparse.Namespace) -> int:
     live = _live(args)
-    res, out = run_to_log(
-        args.spec,
-        args.out,
-        law=args.law,
-        steps=args.steps,
-        transport=make_transport(args),
-        force=args.force,
-        fmi=args.fmi,
-        fmu_dir=args.fmu_dir,
-        run_id=args.run_id,
-        timeout=args.timeout,
-        progress=not args.no_progress,
-        key_file=args.key_file,
-        extra_observers=[live] if live is not None else [],
-    )
+    from .master import sigterm_interrupts
+
+    with sigterm_interrupts():
+        res, out = run_to_log(
+            args.spec,
+            args.out,
+            law=args.law,
+            steps=args.steps,
+            transport=make_transport(args),
+            force=args.force,
+            fmi=args.fmi,
+            fmu_dir=args.fmu_dir,
+            run_id=args.run_id,
+            timeout=args.timeout,
+            progress=not args.no_progress,
+            key_file=args.key_file,
+            extra_observers=[live] if live is not None else [],
+            overwrite=args.overwrite,
+        )
     print(_summary(res, out), flush=True)
     if res.error:
         print(f"error: {res.error}", file=sys.stderr)
@@ -709,11 +793,10 @@ def _run(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     """The paper's example end to end: design, co-simulate both laws, verify, plot."""
     from ..agents.control.design import design
+    from .master import sigterm_interrupts
     from .spec import load_scenario
 
-    specs = Path(__file__).resolve().parent.parent / "specs"
-    if not specs.is_dir():
-        specs = Path("specs")
+    specs = shipped_specs()
     status = 0
     out_dir = Path(args.out_dir)
     for name in ("paper_example", "paper_example_output"):
@@ -732,9 +815,13 @@ def _demo(args: argparse.Namespace) -> int:
             listen=[],
             config=None,
         )
-        res, out = run_to_log(
-            str(spec), str(out_dir / f"{name}.mcap"), transport=make_transport(ns)
-        )
+        with sigterm_interrupts():
+            res, out = run_to_log(
+                str(spec),
+                str(out_dir / f"{name}.mcap"),
+                transport=make_transport(ns),
+                overwrite=True,  # the demo's own folder: each demo replaces the last one's
+            )
         print(_summary(res, out))
         if res.error:
             print(f"error: {res.error}", file=sys.stderr)

@@ -5,6 +5,9 @@ the design in its metadata and the scenario embedded as an attachment. Each chec
 pass/fail, the measured figure and a detail line:
 
 =================  ==========================================================================
+integrity          the file's CRC-32s (data section in Data End, summary in the footer; chunk
+                   and attachment CRCs as records are read) match, and every embedded
+                   document (design, result stats, FMU records, numbers) parses.
 completeness       every step 0..K-1 of every channel, no gap, no duplicate, sequence = k,
                    log_time = publish_time = k Ts, log time monotone; a truncated file is
                    "complete up to step k". K = ``bipform.result`` completed, else run steps.
@@ -62,6 +65,7 @@ from ...agents.control.design import AgentGains, Design
 from ...agents.control.design import design as make_design
 from ...agents.control.graph import SignedGraph
 from ...agents.control.refsim import simulate
+from ...argtypes import nonnegative_float, positive_float
 from .mcaplog import LogData, LogError, expected_topics, read_log
 from .seal import check_seals, log_key
 
@@ -522,7 +526,13 @@ def _check_completeness(c: _Ctx) -> Check:
         if n and not (name == "gaps" and log.truncated and not dups):
             problems.append(f"{n} {name}")
     if log.truncated:
-        problems.insert(0, "log truncated: " + "; ".join(log.problems or ["no footer"]))
+        problems.insert(
+            0,
+            "log truncated: "
+            + "; ".join(log.problems or ["no footer"])
+            + f" (bipform recover {log.path} --out FIXED.mcap rewrites its readable part "
+            "as a complete, indexed log)",
+        )
     elif log.problems:
         problems.insert(0, "unreadable records: " + "; ".join(log.problems[:3]))
     up_to = c.Kc - 1
@@ -1124,8 +1134,23 @@ def _check_authentic(c: _Ctx) -> Check:
     figure, detail = rep.verdict()
     return Check("authentic", rep.ok, figure, detail, value=float(rep.steps - 1))
 
+def _check_integrity(c: _Ctx) -> Check:
+    bad = list(c.log.integrity)
+    bad += [p for p in c.log.problems if "CRC" in p or "crc" in p]
+    rec = c.log.metadata.get("bipform.recovered")
+    if rec is not None:
+        bad.append(
+            f"rewritten by bipform recover from {rec.get('source', '?')}"
+            + (f" ({rec['problems']})" if rec.get("problems") else "")
+            + ": its bytes are not the run's own"
+        )
+    if bad:
+        return Check("integrity", False, f"{len(bad)} problems", "; ".join(bad[:4]))
+    return Check("integrity", True, "CRCs match, metadata parses")
+
 
 _CHECKS: dict[str, Callable[[_Ctx], Check]] = {
+    "integrity": _check_integrity,
     "completeness": _check_completeness,
     "run_status": _check_run_status,
     "certificate": _check_certificate,
@@ -1144,6 +1169,10 @@ _CHECKS: dict[str, Callable[[_Ctx], Check]] = {
 }
 
 
+#: the checks that still run on a file that fails its integrity check
+_FRAMING_CHECKS = frozenset({"integrity", "run_status"})
+
+
 def verify_data(
     log: LogData,
     *,
@@ -1157,9 +1186,37 @@ def verify_data(
 ) -> Report:
     """Run every check on an already read log (see the module docstring); ``secret``: the
     run secret, for the ``authentic`` check (None: unchecked)."""
-    c = _Ctx(log, tol, rate_margin, rel, law_tol, tol_thirdparty, secret)
+    try:
+        c = _Ctx(log, tol, rate_margin, rel, law_tol, tol_thirdparty, secret)
+    except Exception as exc:  # noqa: BLE001 - a malformed log fails, it does not crash
+        if debug:
+            raise
+        return Report(
+            path=str(log.path),
+            checks=[Check("log", False, "unreadable", f"{type(exc).__name__}: {exc}")],
+            complete_up_to=-1,
+            steps_expected=0,
+            truncated=log.truncated,
+            run={},
+        )
     checks = []
+    # A file whose CRCs or embedded documents are broken was changed after it was
+    # written: its content proves nothing, so only integrity and the run's own status
+    # are reported (bipform recover rewrites what is readable, to look at).
+    damaged = bool(log.integrity)
     for name, fn in _CHECKS.items():
+        if damaged and name not in _FRAMING_CHECKS:
+            checks.append(
+                Check(
+                    name,
+                    False,
+                    "not checked",
+                    "the file fails its integrity check; bipform recover rewrites its "
+                    "readable part",
+                    skipped=True,
+                )
+            )
+            continue
         try:
             chk = fn(c)
         except _Unavailable as exc:
@@ -1189,7 +1246,7 @@ def verify_log(path: str | os.PathLike[str], **options: Any) -> Report:
     replay, 1e-9), ``law_tol`` (consistency, derived signals, plant model, 1e-12),
     ``secret`` (the run secret: check the seals).
     """
-    return verify_data(read_log(path), **options)
+    return verify_data(read_log(path, skip_damaged=True), **options)
 
 
 def verify_main(argv: Sequence[str] | None = None) -> int:
@@ -1202,31 +1259,31 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("log", help="the run's .mcap file")
     ap.add_argument(
         "--tol",
-        type=float,
+        type=positive_float,
         default=1e-6,
         help="final formation / observer / estimator error bound (default 1e-6)",
     )
     ap.add_argument(
         "--rate-margin",
-        type=float,
+        type=nonnegative_float,
         default=0.1,
         help="allowed excess of the decay rate over the slowest mode (default 0.1)",
     )
     ap.add_argument(
         "--rel",
-        type=float,
+        type=positive_float,
         default=1e-9,
         help="relative tolerance of the design and replay checks (default 1e-9)",
     )
     ap.add_argument(
         "--law-tol",
-        type=float,
+        type=positive_float,
         default=1e-12,
         help="relative tolerance of the consistency checks (default 1e-12)",
     )
     ap.add_argument(
         "--tol-thirdparty",
-        type=float,
+        type=positive_float,
         default=0.1,
         help="final formation error bound of agents whose plant is a third-party FMU "
         "(identified, possibly nonlinear; default 0.1)",
@@ -1268,6 +1325,15 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:  # noqa: BLE001 - a damaged log is named, never a traceback
+        if args.debug:
+            raise
+        print(
+            f"error: {args.log}: cannot verify: {type(exc).__name__}: {exc} "
+            "(the file is damaged; --debug shows the traceback)",
+            file=sys.stderr,
+        )
         return 1
     if args.json:
         print(json.dumps(report.to_json(), indent=2))

@@ -27,7 +27,6 @@ import functools
 import itertools
 import os
 import shutil
-import tempfile
 import warnings
 from collections import deque
 from collections.abc import Sequence
@@ -37,8 +36,9 @@ from typing import Any, NoReturn, Protocol, cast
 import numpy as np
 
 from ...errors import ParticipantError
+from .. import scratch
 
-__all__ = ["Plant", "FmuPlant", "PlantBatch", "fmu_variables"]
+__all__ = ["Plant", "FmuPlant", "PlantBatch", "fmu_variables", "read_fmu_description"]
 
 _STATUS = ["OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING"]
 
@@ -105,6 +105,53 @@ def fmu_variables(md, role: str, count: int) -> list[str]:
     return [f"{role}[{j}]" for j in range(1, count + 1)]
 
 
+def read_fmu_description(path: str | os.PathLike[str]) -> Any:
+    """fmpy's model description of the FMU at ``path``, after checking it is an FMU.
+
+    Raises ValueError naming the file and what is wrong with it: not a file, not a zip
+    archive, no ``modelDescription.xml`` (with what the archive holds instead), a
+    modelDescription.xml fmpy cannot read or without an FMI 2.0 / 3.0 ``fmiVersion``.
+    """
+    import zipfile
+
+    import fmpy
+
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"FMU file not found: {p}")
+    if not zipfile.is_zipfile(p):
+        raise ValueError(f"{p}: not an FMU (an FMU is a zip archive; this file is not one)")
+    try:
+        with zipfile.ZipFile(p) as z:
+            names = z.namelist()
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"{p}: not a readable FMU archive: {exc}") from None
+    if "modelDescription.xml" not in names:
+        held = ", ".join(names[:4]) + (f" (+{len(names) - 4})" if len(names) > 4 else "")
+        raise ValueError(
+            f"{p}: not an FMU: the archive has no modelDescription.xml (it holds "
+            f"{held or 'nothing'})"
+        )
+    from xml.etree import ElementTree
+
+    try:
+        with zipfile.ZipFile(p) as z:
+            root = ElementTree.fromstring(z.read("modelDescription.xml"))
+    except (OSError, zipfile.BadZipFile, ElementTree.ParseError) as exc:
+        raise ValueError(f"{p}: modelDescription.xml is not readable XML: {exc}") from None
+    version = root.get("fmiVersion")
+    if root.tag != "fmiModelDescription" or not (version or "").startswith(("2.", "3.")):
+        raise ValueError(
+            f"{p}: modelDescription.xml is not an FMI 2.0 or 3.0 model description "
+            f"(<{root.tag}> with fmiVersion {version!r})"
+        )
+    try:
+        md = fmpy.read_model_description(str(p), validate=False)
+    except Exception as exc:  # noqa: BLE001 - fmpy raises bare Exception types for bad XML
+        raise ValueError(f"{p}: modelDescription.xml cannot be read: {exc}") from None
+    return md
+
+
 class FmuPlant:
     """One FMU (FMI 2.0 or 3.0 Co-Simulation) as a lock-step plant.
 
@@ -132,8 +179,6 @@ class FmuPlant:
         start_values: dict[str, float] | None = None,
         has_feedthrough: bool = True,
     ) -> None:
-        import fmpy
-
         self.path = Path(path)
         self.name = name
         self.Ts = float(Ts)
@@ -141,11 +186,9 @@ class FmuPlant:
         self._start_values = dict(start_values or {})
         self._log: deque[str] = deque(maxlen=50)
         try:
-            self.md = fmpy.read_model_description(str(self.path), validate=False)
-        except Exception as exc:  # fmpy raises bare Exception types for broken archives
-            raise ParticipantError(
-                f"{name}: cannot read FMU {self.path}: {exc}", participant=name
-            ) from None
+            self.md = read_fmu_description(self.path)
+        except ValueError as exc:
+            raise ParticipantError(f"{name}: {exc}", participant=name) from None
         self.fmi3 = self.md.fmiVersion.startswith("3")
         if self.md.coSimulation is None:
             raise ParticipantError(
@@ -183,7 +226,7 @@ class FmuPlant:
         from fmpy.fmi2 import FMU2Slave
         from fmpy.fmi3 import FMU3Slave
 
-        self._tmp = tempfile.mkdtemp(prefix=f"bipform-{self.name}-")
+        self._tmp = scratch.mkdtemp(prefix=f"bipform-{self.name}-")
         unzip = fmpy.extract(str(self.path), unzipdir=self._tmp)
         cls = FMU3Slave if self.fmi3 else FMU2Slave
         try:

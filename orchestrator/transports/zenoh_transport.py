@@ -70,7 +70,6 @@ import socket
 import struct
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import weakref
@@ -111,6 +110,7 @@ from ...errors import (
     ProtocolError,
     TransportTimeout,
 )
+from .. import scratch
 from ..plants.fmu import FmuPlant, Plant
 from ..plants.host import RemotePlant
 from ..transport import AgentReply, RunSetup
@@ -232,7 +232,7 @@ class ZenohTransport:
         agent_config: str | os.PathLike[str] | None = None,
         timeout: float | None = None,
         join_timeout: float | None = None,
-        grace: float = 3.0,
+        grace: float = 10.0,
         multicast_scouting: bool | None = None,
         on_command: Callable[[str], None] | None = None,
         key_file: str | os.PathLike[str] | None = None,
@@ -644,7 +644,7 @@ class ZenohTransport:
 
     def _tmpdir(self) -> Path:
         if self._tmp is None:
-            self._tmp = Path(tempfile.mkdtemp(prefix=f"bipform-{self.run_id}-"))
+            self._tmp = Path(scratch.mkdtemp(prefix=f"bipform-{self.run_id}-"))
         return self._tmp
 
     def _spawn(self, join_timeout: float) -> None:
@@ -675,6 +675,7 @@ class ZenohTransport:
         """Write the key file; print the command of every process on another host."""
         path = self._key_file or (self._tmpdir() / "run.key")
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        os.fchmod(fd, 0o600)  # an existing file keeps its mode through O_CREAT: set it
         with os.fdopen(fd, "w") as f:
             f.write(self._secret.hex() + "\n")
         self.key_file = path
