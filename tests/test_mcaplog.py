@@ -744,7 +744,7 @@ def test_a_failing_writer_thread_is_reported_at_the_next_step(tmp_path, paper, m
     lg = McapLogger(path, threaded=True, chunk_size=4096)
     lg.start(refsim_run_info(paper, d, steps=30))
     monkeypatch.setattr(McapWriter, "write_chunk", write_chunk)
-    with pytest.raises(LogError, match="writer thread failed: .*No space left"):
+    with pytest.raises(LogError, match="cannot write step 3: No space left"):
         for rec in recs:
             lg.step_complete(rec.k, rec)
             while failed and lg._thread_error is None:  # give the thread time to report

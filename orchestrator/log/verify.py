@@ -81,6 +81,7 @@ __all__ = [
 ]
 
 CHECK_NAMES = (
+    "integrity",
     "completeness",
     "run_status",
     "certificate",
