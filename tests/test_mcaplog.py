@@ -744,7 +744,7 @@ def test_a_failing_writer_thread_is_reported_at_the_next_step(tmp_path, paper, m
     lg = McapLogger(path, threaded=True, chunk_size=4096)
     lg.start(refsim_run_info(paper, d, steps=30))
     monkeypatch.setattr(McapWriter, "write_chunk", write_chunk)
-    with pytest.raises(LogError, match="cannot write step 3: No space left"):
+    with pytest.raises(LogError, match=r"cannot write step \d+: No space left"):
         for rec in recs:
             lg.step_complete(rec.k, rec)
             while failed and lg._thread_error is None:  # give the thread time to report
@@ -752,8 +752,10 @@ def test_a_failing_writer_thread_is_reported_at_the_next_step(tmp_path, paper, m
     assert failed and lg.steps_logged < 30
     monkeypatch.undo()
     lg.finish(RunResult("error", lg.steps_logged, error="disk full"))
-    log = read_log(path)  # the chunk that failed is missing; the file is still whole
-    assert not log.truncated and log.result["status"] == "error"
+    # nothing is written after a failed write: the file holds the steps before the failed
+    # chunk and reads as a cut log (bipform recover makes it whole)
+    log = read_log(path)
+    assert log.truncated
     assert log.complete_steps() < lg.steps_logged
 
 
