@@ -738,16 +738,19 @@ def test_a_failing_writer_thread_is_reported_at_the_next_step(tmp_path, paper, m
     lg = McapLogger(path, threaded=True, chunk_size=4096)
     lg.start(refsim_run_info(paper, d, steps=30))
     monkeypatch.setattr(McapWriter, "write_chunk", write_chunk)
-    with pytest.raises(LogError, match="writer thread failed: .*No space left"):
+    with pytest.raises(LogError, match=r"t\.mcap: cannot write step \d+: No space left"):
         for rec in recs:
             lg.step_complete(rec.k, rec)
             while failed and lg._thread_error is None:  # give the thread time to report
                 time.sleep(0.001)
     assert failed and lg.steps_logged < 30
     monkeypatch.undo()
+    # issue 22: after a failed write nothing more goes into the file (a torn record would
+    # make every later byte unreadable); finish closes it without raising the same error
+    # again: the file reads as a truncated log of the chunks written before the failure
     lg.finish(RunResult("error", lg.steps_logged, error="disk full"))
-    log = read_log(path)  # the chunk that failed is missing; the file is still whole
-    assert not log.truncated and log.result["status"] == "error"
+    log = read_log(path)
+    assert log.truncated and log.result is None
     assert log.complete_steps() < lg.steps_logged
 
 

@@ -76,6 +76,7 @@ __all__ = [
 ]
 
 CHECK_NAMES = (
+    "integrity",
     "completeness",
     "run_status",
     "certificate",
