@@ -165,17 +165,32 @@ def third_party_plant(
     from ..fmus.builder import fmu_sha256
 
     ref = f.fmu
-    path = Path(ref.path)
-    if not path.is_file():
-        raise BipformError(f"follower {f.name}: FMU file not found: {path}")
-    if infos is not None:
-        with zipfile.ZipFile(path) as z:
-            xml = z.read("modelDescription.xml").decode("utf-8")
-        infos.append(
-            FmuInfo(
-                participant=f.name, path=str(path), sha256=fmu_sha256(path), model_description=xml
+    comps = (
+        [(f"{f.name}.{c.name}", c.path) for c in ref.system.components]
+        if ref.system is not None
+        else [(f.name, ref.path)]
+    )
+    for participant, fpath in comps:
+        path = Path(fpath)
+        if not path.is_file():
+            raise BipformError(f"follower {f.name}: FMU file not found: {path}")
+        if infos is not None:
+            with zipfile.ZipFile(path) as z:
+                xml = z.read("modelDescription.xml").decode("utf-8")
+            infos.append(
+                FmuInfo(
+                    participant=participant,
+                    path=str(path),
+                    sha256=fmu_sha256(path),
+                    model_description=xml,
+                )
             )
-        )
+    if ref.system is not None:
+        from .plants.system import SystemPlant
+
+        # a plant system is stepped here, component by component (not on a plant host)
+        return SystemPlant(ref.system, f.name, Ts=Ts, start_values=dict(ref.parameters))
+    path = Path(ref.path)
     return (factory or FmuPlant)(
         path,
         f.name,
@@ -218,7 +233,7 @@ def run(
     for f in scenario.followers:
         if f.fmu is not None and law == "state" and len(f.fmu.states) != f.n:
             raise BipformError(
-                f"follower {f.name}: law (16) needs the state of {Path(f.fmu.path).name}, but "
+                f"follower {f.name}: law (16) needs the state of its {f.fmu.label}, but "
                 f"fmu.states maps {len(f.fmu.states)} of {f.n} states; "
                 "use law (50) (--controller output)"
             )

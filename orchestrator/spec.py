@@ -97,7 +97,12 @@ _FMU = {
     "u_op",
     "max_fit_error",
     "identify_steps",
+    "y_op",
+    "components",
+    "connections",
 }
+_COMPONENT = {"name", "path", "parameters"}
+_CONNECTION = {"from", "to", "factor", "offset"}
 
 
 class SpecError(ValueError):
@@ -476,13 +481,79 @@ def _placement(cx: _Ctx, obj: Any, names: list[str]) -> Placement:
     return Placement(hosts=tuple(hosts))
 
 
-def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
-    cx.table(obj, path, _FMU, {"path", "inputs", "outputs"})
-    fpath = obj["path"]
+def _fmu_path(cx: _Ctx, fpath: Any, path: str) -> str:
     if not isinstance(fpath, str) or not fpath:
-        raise cx.fail(f"{path}.path", f"expected the FMU file path, got {_kind(fpath)}")
+        raise cx.fail(path, f"expected the FMU file path, got {_kind(fpath)}")
     if cx.base is not None and not Path(fpath).is_absolute():
         fpath = str((cx.base / fpath).resolve())
+    return fpath
+
+
+def _parameters(cx: _Ctx, params: Any, path: str) -> tuple[tuple[str, float], ...]:
+    if not isinstance(params, Mapping):
+        raise cx.fail(path, f"expected a table name = value, got {_kind(params)}")
+    return tuple((str(k), float(cx.number(v, f"{path}.{k}"))) for k, v in params.items())
+
+
+def _plant_system(cx: _Ctx, obj: Any, path: str, names: dict[str, tuple[str, ...]]) -> Any:
+    """``fmu.components`` + ``fmu.connections``: a PlantSystem (ports ``component.variable``)."""
+    from .plants.system import Component, Connection, PlantSystem, PlantSystemError, Port
+
+    comps_raw = obj["components"]
+    if not isinstance(comps_raw, list) or not comps_raw:
+        raise cx.fail(f"{path}.components", f"expected a list of tables, got {_kind(comps_raw)}")
+    comps = []
+    for j, c in enumerate(comps_raw):
+        where = f"{path}.components[{j}]"
+        cx.table(c, where, _COMPONENT, {"name", "path"})
+        try:
+            comps.append(
+                Component(
+                    name=c["name"],
+                    path=_fmu_path(cx, c["path"], f"{where}.path"),
+                    parameters=_parameters(cx, c.get("parameters", {}), f"{where}.parameters"),
+                )
+            )
+        except PlantSystemError as exc:
+            raise cx.fail(f"{where}.name", str(exc)) from None
+    conns = []
+    conns_raw = obj.get("connections", [])
+    if not isinstance(conns_raw, list):
+        raise cx.fail(f"{path}.connections", f"expected a list of tables, got {_kind(conns_raw)}")
+    try:
+        for j, c in enumerate(conns_raw):
+            where = f"{path}.connections[{j}]"
+            cx.table(c, where, _CONNECTION, {"from", "to"})
+            conns.append(
+                Connection(
+                    src=Port.parse(c["from"], where=f"{where}.from"),
+                    dst=Port.parse(c["to"], where=f"{where}.to"),
+                    factor=float(cx.number(c.get("factor", 1.0), f"{where}.factor")),
+                    offset=float(cx.number(c.get("offset", 0.0), f"{where}.offset")),
+                )
+            )
+        ports = {
+            key: tuple(Port.parse(v, where=f"{path}.{key}[{j}]") for j, v in enumerate(vals))
+            for key, vals in names.items()
+        }
+        return PlantSystem(
+            components=tuple(comps),
+            connections=tuple(conns),
+            inputs=ports["inputs"],
+            outputs=ports["outputs"],
+            states=ports["states"],
+        )
+    except PlantSystemError as exc:
+        raise cx.fail(path, str(exc)) from None
+
+
+def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
+    cx.table(obj, path, _FMU, {"inputs", "outputs"})
+    if ("path" in obj) == ("components" in obj):
+        raise cx.fail(
+            path, "give exactly one of fmu.path (one FMU) or fmu.components (several FMUs)"
+        )
+    fpath = _fmu_path(cx, obj["path"], f"{path}.path") if "path" in obj else ""
     names = {}
     for key in ("inputs", "outputs", "states"):
         raw = obj.get(key, [])
@@ -496,12 +567,10 @@ def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
             f"{path}.outputs",
             f"expected {p} output variables (p = {p}), got {len(names['outputs'])}",
         )
-    params = obj.get("parameters", {})
-    if not isinstance(params, Mapping):
-        raise cx.fail(f"{path}.parameters", f"expected a table name = value, got {_kind(params)}")
-    plist = tuple(
-        (str(k), float(cx.number(v, f"{path}.parameters.{k}"))) for k, v in params.items()
-    )
+    plist = _parameters(cx, obj.get("parameters", {}), f"{path}.parameters")
+    system = _plant_system(cx, obj, path, names) if "components" in obj else None
+    if system is None and "connections" in obj:
+        raise cx.fail(f"{path}.connections", "only with fmu.components (several FMUs)")
     model = obj.get("model", "identify")
     if model not in ("identify", "given"):
         raise cx.fail(f"{path}.model", f'expected "identify" or "given", got {model!r}')
@@ -511,6 +580,9 @@ def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
     u_op = obj.get("u_op")
     if u_op is not None:
         u_op = tuple(float(v) for v in cx.vector(u_op, f"{path}.u_op", len(names["inputs"])))
+    y_op = obj.get("y_op")
+    if y_op is not None:
+        y_op = tuple(float(v) for v in cx.vector(y_op, f"{path}.y_op", p))
     mfe = float(cx.number(obj.get("max_fit_error", 0.05), f"{path}.max_fit_error", positive=True))
     isteps = int(
         cx.number(
@@ -528,22 +600,34 @@ def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
         u_op=u_op,
         max_fit_error=mfe,
         identify_steps=isteps,
+        y_op=y_op,
+        system=system,
     )
+
+
+def _follower_name(cx: _Ctx, ft: Any, path: str, idx: int, names: set[str]) -> str:
+    """Every follower's name: letters, digits, '_' or '-' (it names files and key segments)."""
+    name = ft.get("name", f"follower_{idx + 1}")
+    if not isinstance(name, str) or not name.replace("_", "").replace("-", "").isalnum():
+        raise cx.fail(
+            f"{path}.name", f"expected a name of letters, digits, '_' or '-', got {name!r}"
+        )
+    if name in names:
+        raise cx.fail(f"{path}.name", f"duplicate follower name {name!r}")
+    names.add(name)
+    return name
 
 
 def _follower(cx: _Ctx, ft: Any, path: str, idx: int, h: int, p: int, names: set[str]) -> Follower:
     cx.table(ft, path, _FOLLOWER, {"delta"})
     fmu = _fmu_ref(cx, ft["fmu"], f"{path}.fmu", p) if "fmu" in ft else None
+    name = _follower_name(cx, ft, path, idx, names)
     if fmu is not None and fmu.model == "identify":
         for key in ("A", "B", "C", "D", "x0", "K1", "Gamma"):
             if key in ft:
                 raise cx.fail(
                     f"{path}.{key}", 'not with fmu.model = "identify" (the model is identified)'
                 )
-        name = ft.get("name", f"follower_{idx + 1}")
-        if not isinstance(name, str) or name in names:
-            raise cx.fail(f"{path}.name", f"expected a unique name, got {name!r}")
-        names.add(name)
         delta = cx.vector(ft["delta"], f"{path}.delta", p)
         z = frozen_array(np.zeros((0, 0)))
         opt: dict[str, Any] = {
@@ -559,14 +643,6 @@ def _follower(cx: _Ctx, ft: Any, path: str, idx: int, h: int, p: int, names: set
     for key in ("A", "B", "C", "x0"):
         if key not in ft:
             raise cx.fail(f"{path}.{key}", "missing required field")
-    name = ft.get("name", f"follower_{idx + 1}")
-    if not isinstance(name, str) or not name.replace("_", "").replace("-", "").isalnum():
-        raise cx.fail(
-            f"{path}.name", f"expected a name of letters, digits, '_' or '-', got {name!r}"
-        )
-    if name in names:
-        raise cx.fail(f"{path}.name", f"duplicate follower name {name!r}")
-    names.add(name)
     A = cx.matrix(ft["A"], f"{path}.A", (None, None))
     if A.shape[0] != A.shape[1] or A.shape[0] == 0:
         raise cx.fail(f"{path}.A", f"expected a square matrix, got {A.shape[0]}x{A.shape[1]}")
@@ -590,6 +666,13 @@ def _follower(cx: _Ctx, ft: Any, path: str, idx: int, h: int, p: int, names: set
         opt["xhat0"] = cx.vector(ft["xhat0"], f"{path}.xhat0", n)
     if "eta0" in ft:
         opt["eta0"] = cx.vector(ft["eta0"], f"{path}.eta0", h)
+    if fmu is not None:
+        if fmu.u_op is not None:
+            if len(fmu.u_op) != m:
+                raise cx.fail(f"{path}.fmu.u_op", f"expected {m} values (m = {m})")
+            opt["u_op"] = frozen_array(fmu.u_op)
+        if fmu.y_op is not None:
+            opt["y_op"] = frozen_array(fmu.y_op)
     return Follower(name=name, A=A, B=B, C=C, D=D, x0=x0, delta=delta, fmu=fmu, **opt)
 
 
@@ -821,5 +904,30 @@ def scenario_to_toml(sc: Scenario) -> str:
                 parts.append(
                     "parameters = { " + ", ".join(f"{k} = {v!r}" for k, v in r.parameters) + " }"
                 )
+            for key in ("u_op", "y_op"):
+                if getattr(r, key) is not None:
+                    parts.append(f"{key} = {_toml_value(list(getattr(r, key)))}")
+            if r.system is not None:
+                parts = [q for q in parts if not q.startswith("path = ")]
+                comps = []
+                for c in r.system.components:
+                    cp = [f"name = {_toml_value(c.name)}", f"path = {_toml_value(c.path)}"]
+                    if c.parameters:
+                        cp.append(
+                            "parameters = { "
+                            + ", ".join(f"{_toml_value(k)} = {v!r}" for k, v in c.parameters)
+                            + " }"
+                        )
+                    comps.append("{ " + ", ".join(cp) + " }")
+                parts.append("components = [" + ", ".join(comps) + "]")
+                conns = [
+                    "{ "
+                    + f"from = {_toml_value(str(c.src))}, to = {_toml_value(str(c.dst))}, "
+                    + f"factor = {c.factor!r}, offset = {c.offset!r}"
+                    + " }"
+                    for c in r.system.connections
+                ]
+                if conns:
+                    parts.append("connections = [" + ", ".join(conns) + "]")
             out.append("fmu = { " + ", ".join(parts) + " }")
     return "\n".join(out) + "\n"

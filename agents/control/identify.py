@@ -38,6 +38,7 @@ __all__ = [
     "fit_error",
     "fit_errors",
     "estimate_initial_state",
+    "estimate_operating_point",
     "ORDER_RTOL",
 ]
 
@@ -138,9 +139,26 @@ def identify_from_pulses(
     wy = np.max(np.abs(h[1:]), axis=(0, 2))
     wu = np.max(np.abs(h[1:]), axis=(0, 1))
     if not np.any(wy > 0):
-        raise IdentificationError(
-            "markov: every pulse response h_1..h_K is zero: the outputs do not depend on the inputs"
+        if not np.any(h[0] != 0):
+            raise IdentificationError(
+                "markov: every pulse response h_0..h_K is zero: the outputs do not depend on "
+                "the inputs"
+            )
+        # a memoryless plant y = D u: order 0 (h_1..h_K are exactly zero)
+        if order is not None and int(order) != 0:
+            raise IdentificationError(
+                f"order: the data is of a static plant (y = D u, h_1..h_K = 0), not of order "
+                f"{order}; give order 0 or none"
+            )
+        D = h[0].copy()
+        info = IdentifyInfo(
+            order=0,
+            order_rule="static: h_1..h_K = 0",
+            hankel_sv=(),
+            markov_error=0.0,
+            hankel_shape=(0, 0),
         )
+        return np.zeros((0, 0)), np.zeros((0, m)), np.zeros((p, 0)), D, info
     wy = np.where(wy > 0, wy, 1.0)
     wu = np.where(wu > 0, wu, 1.0)
     hs = h[1:] / wy[None, :, None] * wu[None, None, :]
@@ -223,6 +241,68 @@ def estimate_initial_state(A, B, C, D, u: np.ndarray, y: np.ndarray) -> np.ndarr
         CAk = CAk @ A
     x0, *_ = np.linalg.lstsq(obs, resid.reshape(-1), rcond=None)
     return x0
+
+
+def _observability(A: np.ndarray, C: np.ndarray, K: int) -> np.ndarray:
+    """[C; C A; ...; C A^(K-1)], shape (K p, n)."""
+    p, n = C.shape
+    obs = np.empty((K * p, n))
+    CAk = C.copy()
+    for k in range(K):
+        obs[k * p : (k + 1) * p] = CAk
+        CAk = CAk @ A
+    return obs
+
+
+def estimate_operating_point(
+    A, C, y_free: np.ndarray, y_op: np.ndarray | None = None, *, rtol: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(x0, y_op, residual) explaining a free run of the affine model at u = u_op.
+
+    The free run of ``x(k+1) = A x + B (u - u_op)``, ``y = C x + D (u - u_op) + y_op`` at
+    u = u_op is ``y(k) = C A^k x0 + y_op``. In this order:
+
+    1. ``y_op`` given: x0 by least squares on ``y - y_op``;
+    2. x0 alone explains the run (relative residual <= ``rtol``; a plant resting at zero,
+       or at any output an integrator state can hold): y_op = 0;
+    3. otherwise x0 and y_op together (least squares on ``[O | 1]``, O the observability
+       matrix): a plant resting at, or settling to, an output away from zero.
+
+    Parameters
+    ----------
+    A (n, n), C (p, n) : the identified model; y_free (K, p) : the free run.
+
+    Returns
+    -------
+    x0 (n,), y_op (p,) and the relative residual ||y - C A^k x0 - y_op|| / ||y||.
+    """
+    A, C = np.atleast_2d(np.asarray(A, dtype=float)), np.atleast_2d(np.asarray(C, dtype=float))
+    y = np.asarray(y_free, dtype=float)
+    K, p = y.shape
+    obs = _observability(A, C, K)
+    scale = max(float(np.linalg.norm(y)), 1e-300)
+
+    def solve(target: np.ndarray) -> tuple[np.ndarray, float]:
+        if obs.shape[1] == 0:
+            return np.zeros(0), float(np.linalg.norm(target)) / scale
+        x0, *_ = np.linalg.lstsq(obs, target.reshape(-1), rcond=None)
+        return x0, float(np.linalg.norm(target.reshape(-1) - obs @ x0)) / scale
+
+    if y_op is not None:
+        yo = np.asarray(y_op, dtype=float).reshape(p)
+        x0, res = solve(y - yo[None, :])
+        return x0, yo, res
+    if A.shape[0] == 0:  # a static plant: its free run is y_op itself
+        yo = y.mean(axis=0)
+        return np.zeros(0), yo, float(np.linalg.norm(y - yo[None, :])) / scale
+    x0, res = solve(y)
+    if res <= rtol:
+        return x0, np.zeros(p), res
+    M = np.hstack([obs, np.tile(np.eye(p), (K, 1))])
+    sol, *_ = np.linalg.lstsq(M, y.reshape(-1), rcond=None)
+    n = A.shape[0]
+    res = float(np.linalg.norm(y.reshape(-1) - M @ sol)) / scale
+    return sol[:n], sol[n:], res
 
 
 def fit_errors(

@@ -57,6 +57,10 @@ class AgentConfig:
     # (j, on_timeout, timeout s) with on_timeout "abort" or "hold-last"; links not named here
     # have no agent-side timeout (the orchestrator's step timeout bounds the run)
     link_policy: tuple[tuple[int, str, float], ...] = ()
+    # the plant's operating point (affine plant, Follower.u_op / y_op): u = u_op + deviation,
+    # the offset in deviations is delta - y_op, law (50)'s observer sees y - y_op; None: zero
+    u_op: np.ndarray | None = None
+    y_op: np.ndarray | None = None
 
     @property
     def neighbours(self) -> tuple[int, ...]:
@@ -90,6 +94,9 @@ class AgentConfig:
             "gGamma": arr(self.gGamma),
             "xhat0": arr(self.xhat0),
         }
+        for key in ("u_op", "y_op"):  # absent without an operating point (JSON unchanged)
+            if getattr(self, key) is not None:
+                out[key] = arr(getattr(self, key))
         if self.link_policy:  # absent when empty: the JSON of a run without policies is unchanged
             out["link_policy"] = [
                 {"from": j, "on_timeout": p, "timeout": t} for j, p, t in self.link_policy
@@ -127,6 +134,8 @@ class AgentConfig:
             gGamma=mat("gGamma"),
             xhat0=mat("xhat0", 1),
             link_policy=_link_policy(obj.get("link_policy")),
+            u_op=mat("u_op", 1),
+            y_op=mat("y_op", 1),
         )
 
 
@@ -195,6 +204,8 @@ def agent_configs(scenario: Scenario, design: Design) -> tuple[AgentConfig, ...]
                     if out_law
                     else None
                 ),
+                u_op=f.u_offset if f.affine else None,
+                y_op=f.y_offset if f.affine else None,
             )
         )
     return tuple(out)
@@ -210,7 +221,14 @@ class AgentController:
         self.eta = np.array(cfg.eta0, dtype=np.float64)
         self.xhat = None if cfg.xhat0 is None else np.array(cfg.xhat0, dtype=np.float64)
         self.u = np.zeros(cfg.m)
-        self._K3delta = cfg.K3 @ cfg.delta
+        if cfg.u_op is None and cfg.y_op is None:
+            self._K3delta = cfg.K3 @ cfg.delta
+            self._op: tuple[np.ndarray, np.ndarray] | None = None
+        else:  # an affine plant: u = u_op + K1 xhat + K2 eta + K3 (delta - y_op)
+            u_op = np.zeros(cfg.m) if cfg.u_op is None else np.asarray(cfg.u_op, dtype=float)
+            y_op = np.zeros(cfg.delta.shape[0]) if cfg.y_op is None else np.asarray(cfg.y_op, float)
+            self._K3delta = cfg.K3 @ (cfg.delta - y_op) + u_op
+            self._op = (u_op, y_op)
         # plain left-to-right addition (specs/protocol.md section 11; not sum(), which is
         # compensated from Python 3.12 on)
         abs_sum = 0.0
@@ -235,8 +253,13 @@ class AgentController:
                 if meas is None:
                     raise ValueError(f"agent {c.i}: law (50) needs y_i({k - 1}) at step {k}")
                 # xhat(k) = A xhat(k-1) + B u(k-1) - gamma Gamma (yhat(k-1) - y(k-1))
-                ytilde = c.C @ self.xhat + c.D @ self.u - meas
-                self.xhat = c.A @ self.xhat + c.B @ self.u - c.gGamma @ ytilde
+                if self._op is None:
+                    ytilde = c.C @ self.xhat + c.D @ self.u - meas
+                    self.xhat = c.A @ self.xhat + c.B @ self.u - c.gGamma @ ytilde
+                else:  # in deviations from the operating point
+                    du = self.u - self._op[0]
+                    ytilde = c.C @ self.xhat + c.D @ du - (meas - self._op[1])
+                    self.xhat = c.A @ self.xhat + c.B @ du - c.gGamma @ ytilde
             self.u = c.K1 @ self.xhat + c.K2 @ self.eta + self._K3delta
         return self.u
 

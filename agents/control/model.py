@@ -8,7 +8,7 @@ The loader that builds these from TOML lives in :mod:`bipform.orchestrator.spec`
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -46,6 +46,12 @@ class FmuRef:
     on the inputs, outputs sampled at k*Ts); ``states`` optionally maps variables to x for law
     (16). ``model`` is ``"given"`` (A, B, C, D in the spec) or ``"identify"`` (bipform
     identifies a discrete-time model at Ts around the operating point ``u_op``).
+
+    ``u_op`` / ``y_op``: the operating point (the plant is affine around it, see
+    :class:`Follower`); ``y_op`` given is taken as the equilibrium output instead of the one
+    identification finds. ``system``: when several FMUs make the plant, a
+    :class:`bipform.orchestrator.plants.system.PlantSystem` (then ``path`` is ``""`` and the
+    names are ``component.variable``).
     """
 
     path: str
@@ -58,6 +64,20 @@ class FmuRef:
     u_op: tuple[float, ...] | None = None
     max_fit_error: float = 0.05
     identify_steps: int = 200
+    y_op: tuple[float, ...] | None = None
+    system: Any = None  # PlantSystem (orchestrator layer; typed loosely: numpy-only here)
+
+    @property
+    def files(self) -> tuple[str, ...]:
+        """Every .fmu file of the plant (one, or the system's components in order)."""
+        return tuple(self.system.paths) if self.system is not None else (self.path,)
+
+    @property
+    def label(self) -> str:
+        """``FMU a.fmu`` or ``system x=a.fmu + y=b.fmu`` (for messages)."""
+        if self.system is not None:
+            return f"system {self.system.label()}"
+        return f"FMU {self.path.replace(chr(92), '/').rsplit('/', 1)[-1]}"
 
 
 @dataclass(frozen=True)
@@ -65,6 +85,14 @@ class Follower:
     """Follower plant (5): ``x(k+1) = A x + B u``, ``y = C x + D u``; offset ``delta`` (7).
 
     Shapes: A (n, n), B (n, m), C (p, n), D (p, m), x0 (n,), delta (p,).
+
+    With an operating point (``u_op`` (m,), ``y_op`` (p,); None: zero) the plant is affine,
+
+        x(k+1) = A x(k) + B (u(k) - u_op),   y(k) = C x(k) + D (u(k) - u_op) + y_op,
+
+    x is the deviation state, u and y are absolute: the design works on the deviations,
+    the controller applies u_op + (its deviation input) and the formation (9) is in the
+    absolute outputs, i.e. in deviations the offset is delta - y_op.
     ``K1``, ``K2``, ``K3``, ``Gamma``, ``gamma`` and ``mu`` are optional per-agent
     overrides of the design settings (given gains).
     """
@@ -86,6 +114,26 @@ class Follower:
     eta0: np.ndarray | None = None
     fmu: FmuRef | None = None
     fit: dict | None = None  # identification report (third-party FMUs)
+    u_op: np.ndarray | None = None
+    y_op: np.ndarray | None = None
+
+    @property
+    def affine(self) -> bool:
+        """True when the plant has a nonzero operating point (u_op or y_op)."""
+        return bool(
+            (self.u_op is not None and np.any(self.u_op != 0))
+            or (self.y_op is not None and np.any(self.y_op != 0))
+        )
+
+    @property
+    def u_offset(self) -> np.ndarray:
+        """u_op, or zeros (m,)."""
+        return np.zeros(self.m) if self.u_op is None else np.asarray(self.u_op, dtype=float)
+
+    @property
+    def y_offset(self) -> np.ndarray:
+        """y_op, or zeros (p,)."""
+        return np.zeros(self.p) if self.y_op is None else np.asarray(self.y_op, dtype=float)
 
     @property
     def needs_model(self) -> bool:

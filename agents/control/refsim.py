@@ -5,7 +5,7 @@ benchmarks. It follows the compact closed loop (27) / (62) term by term, with th
 observer (29) written per agent as ``xi = Lbar eta - (g d) r`` and
 
     eta(k+1) = eta(k) S_r^T - mu * xi(k) (F H)^T             (rows are agents)
-    x(k+1)   = A x(k) + B u(k)
+    x(k+1)   = A x(k) + B u(k)          (affine plants: in deviations u - u_op, y - y_op)
     xhat(k+1)= A xhat(k) + B u(k) - gamma Gamma C (xhat(k) - x(k))    (law 50)
 
 with block-diagonal A, B, C, D, K1, K2, gamma Gamma (sparse above a few hundred states).
@@ -105,7 +105,14 @@ def simulate(scenario: Scenario, design: Design, steps: int | None = None) -> Tr
     D = _blockdiag([f.D for f in fs], sparse)
     K1 = _blockdiag([a.K1 for a in design.agents], sparse)
     K2 = _blockdiag([a.K2 for a in design.agents], sparse)
-    K3d = np.concatenate([a.K3 @ f.delta for a, f in zip(design.agents, fs)])
+    # affine plants (operating points): the loop runs in deviations, the offset is delta - y_op
+    # and the recorded u, y are absolute (u_op, y_op added); exactly the old sums without them
+    affine = any(f.affine for f in fs)
+    K3d = np.concatenate(
+        [a.K3 @ (f.delta - f.y_offset if affine else f.delta) for a, f in zip(design.agents, fs)]
+    )
+    u_op = np.concatenate([f.u_offset for f in fs]) if affine else None
+    y_op = np.concatenate([f.y_offset for f in fs]) if affine else None
     gG = _blockdiag([a.gamma * a.Gamma for a in design.agents], sparse)
     delta = np.array([f.delta for f in fs]).reshape(N, p)
     mu = np.array([a.mu for a in design.agents])
@@ -140,8 +147,12 @@ def simulate(scenario: Scenario, design: Design, steps: int | None = None) -> Tr
         X[k] = x
         if XH is not None:
             XH[k] = xhat
-        Uo[k] = u
-        Y[k] = y
+        if u_op is not None and y_op is not None:
+            Uo[k] = u + u_op
+            Y[k] = y + y_op
+        else:
+            Uo[k] = u
+            Y[k] = y
         E[k] = eta
         R[k] = r
         xi = Lbar @ eta - gd[:, None] * r[None, :]

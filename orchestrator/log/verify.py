@@ -19,7 +19,8 @@ bipartite_signs    y_i - delta_i -> d_i y_r: the least-squares factor c_i of y_i
                    y_r over the last quarter of the run is d_i (group V1: +1, V2: -1).
 observer           max_i |eta_i - d_i r| at the last step < tol (Lemma 5 / (33)).
 estimator          max_i |xhat_i - x_i| at the last step < tol (law (50); skipped for (16)).
-consistency        u_i(k) = K1 x_i (or xhat_i) + K2 eta_i + K3 delta_i, eta_i(k+1) from the
+consistency        u_i(k) = K1 x_i (or xhat_i) + K2 eta_i + K3 delta_i (affine plants: u_i - u_op
+                   and delta_i - y_op, the deviations), eta_i(k+1) from the
                    recorded eta_j(k) on the signed links (design Lbar, d, g), and for law (50)
                    xhat_i(k+1): recorded data and the log's gains, relative residual <= 1e-12.
 derived_signals    recorded e_i, y_r and max_error equal their definitions from y_i and r.
@@ -750,6 +751,10 @@ def _check_consistency(c: _Ctx) -> Check:
             eta = c.sig(i, "eta")
             u = c.sig(i, "u")
             dl = c.delta(i)
+            f = sc.followers[i - 1]
+            if f.affine:  # u = u_op + K1 x + K2 eta + K3 (delta - y_op): deviations
+                dl = dl - f.y_offset
+                u = u - f.u_offset[None, :]
             pred = xm @ a.K1.T + eta @ a.K2.T + (a.K3 @ dl)[None, :]
             scale = _abs(xm) @ _abs(a.K1).T + _abs(eta) @ _abs(a.K2).T + (_abs(a.K3) @ _abs(dl))
             valid = _finite_rows(xm, eta, u)
@@ -788,6 +793,9 @@ def _check_consistency(c: _Ctx) -> Check:
             for a, f in zip(dsg.agents, sc.followers, strict=True):
                 i = a.i
                 xh, u, y = c.sig(i, "xhat"), c.sig(i, "u"), c.sig(i, "y")
+                if f.affine:  # the observer of an affine plant works in deviations
+                    u = u - f.u_offset[None, :]
+                    y = y - f.y_offset[None, :]
                 gG = a.gamma * a.Gamma
                 yt = xh @ f.C.T + u @ f.D.T - y
                 pred = xh @ f.A.T + u @ f.B.T - yt @ gG.T

@@ -38,7 +38,32 @@ import numpy as np
 
 from ...errors import ParticipantError
 
-__all__ = ["Plant", "FmuPlant", "PlantBatch", "fmu_variables"]
+__all__ = ["Plant", "FmuPlant", "PlantBatch", "PlantValueError", "fmu_variables"]
+
+
+class PlantValueError(ParticipantError):
+    """A plant produced a non-finite output or state (NaN, +-inf) at a step.
+
+    Raised at the plant boundary, before the value reaches a controller or the log; names
+    the participant, the FMU file, the variable and the step (``variable``, ``step``).
+    """
+
+    def __init__(
+        self, message: str, *, participant: str, step: int, variable: str, value: float
+    ) -> None:
+        super().__init__(message, participant=participant, step=step)
+        self.variable = variable
+        self.value = value
+
+
+def _labels(names: Sequence[str], size: int) -> list[str]:
+    """One label per value: the names themselves, or ``name[i]`` for FMI 3 arrays (1-based)."""
+    if len(names) == size:
+        return list(names)
+    if len(names) == 1:
+        return [f"{names[0]}[{i}]" for i in range(1, size + 1)]
+    return [f"value {i} of {', '.join(names)}" for i in range(1, size + 1)]
+
 
 _STATUS = ["OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING"]
 
@@ -171,6 +196,10 @@ class FmuPlant:
         self._vr_x = vrs(states, "state")
         nu, ny, nx = sizes if sizes is not None else (len(inputs), len(outputs), len(states))
         self.nu, self.ny, self.nx = nu, ny, nx
+        #: one label per output value, then per state value (non-finite value errors)
+        self._value_labels = [("output", n) for n in _labels(outputs, ny)] + [
+            ("state", n) for n in _labels(states, nx)
+        ]
         self._tmp = ""
         self._slave = None
         self._k = 0
@@ -306,7 +335,11 @@ class FmuPlant:
             st = self._get(self._c, self._o_vr, n, self._o_ptr)
         if st > 1:
             self._fail("get outputs", st)
-        return self._o_buf[: self.ny].copy(), self._o_buf[self.ny :].copy()
+        o = self._o_buf
+        t = o.sum()
+        if t - t:  # NaN or inf somewhere (or a finite overflow, which check_finite lets pass)
+            self.check_finite(o, self._k)
+        return o[: self.ny].copy(), o[self.ny :].copy()
 
     def get_outputs(self) -> np.ndarray:
         """y now (a copy); cheaper than :meth:`get` when only y changed (feedthrough)."""
@@ -316,7 +349,11 @@ class FmuPlant:
             st = self._get(self._c, self._y_vr, len(self._y_vr), self._o_ptr)
         if st > 1:
             self._fail("get outputs", st)
-        return self._o_buf[: self.ny].copy()
+        y = self._o_buf[: self.ny]
+        t = y.sum()
+        if t - t:
+            self.check_finite(y, self._k, feedthrough=True)
+        return y.copy()
 
     def do_step(self, k: int) -> None:
         """Advance from k*Ts to (k+1)*Ts (time computed from k, never accumulated)."""
@@ -390,6 +427,34 @@ class FmuPlant:
             self._tmp = ""
 
     # -- errors ------------------------------------------------------------------------------
+    def check_finite(self, values: np.ndarray, k: int, *, feedthrough: bool = False) -> None:
+        """Raise :class:`PlantValueError` if ``values`` (y, then x, as read) is not finite.
+
+        ``k``: the step whose values these are (y(k), x(k): read after doStep of step k - 1,
+        or, ``feedthrough``, after setting u(k)).
+        """
+        bad = np.flatnonzero(~np.isfinite(values))
+        if not bad.size:
+            return
+        j = int(bad[0])
+        role, var = self._value_labels[j]
+        when = (
+            f"after setting u({k})"
+            if feedthrough
+            else ("at initialisation" if k == 0 else f"after doStep of step {k - 1}")
+        )
+        others = f" (and {bad.size - 1} more values)" if bad.size > 1 else ""
+        raise PlantValueError(
+            f"{self.name}: FMU {self.path.name}: {role} {var!r} = {float(values[j])!r} at step {k} "
+            f"(t = {k * self.Ts:g} s, {when}){others}: the plant diverged or failed "
+            "(an unstable or stiff integration at this Ts, or an input outside its range); "
+            f"the run stops at step {k}{self._log_tail()}",
+            participant=self.name,
+            step=k,
+            variable=var,
+            value=float(values[j]),
+        )
+
     def _fail(self, what: str, status: int, k: int | None = None) -> NoReturn:
         k = self._k if k is None else k
         label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
@@ -572,6 +637,9 @@ class PlantBatch:
             if isinstance(part, _Run):
                 self._native(self._lib.bipform_batch_get, part)
                 o = self._o[part.o].copy()
+                t = o.sum()
+                if t - t:  # NaN or inf: the first plant with one raises its error
+                    self._check_finite(part, o)
                 ys += [o[y] for y, _ in part.yx]
                 xs += [o[x] for _, x in part.yx]
             else:
@@ -597,6 +665,11 @@ class PlantBatch:
                     o = self._o[part.o].copy()
                     for i, y in part.feed:
                         ys[i] = o[y]
+                        t = o[y].sum()
+                        if t - t:
+                            p = self.plants[i]
+                            assert isinstance(p, FmuPlant)
+                            p.check_finite(o[y], self._step(), feedthrough=True)
             else:
                 i, p = part
                 p.set_inputs(us[i])
@@ -612,6 +685,18 @@ class PlantBatch:
             else:
                 part[1].do_step(k)
         self._k = k + 1
+
+    def _step(self) -> int:
+        """The step the plants are at: the batch's count, else the first FmuPlant's."""
+        if self._k is not None:
+            return self._k
+        return self._batched[0]._k if self._batched else 0
+
+    def _check_finite(self, run: _Run, o: np.ndarray) -> None:
+        k = self._step()
+        for n, (y, x) in enumerate(run.yx):
+            p = self._batched[run.lo + n]
+            p.check_finite(np.concatenate([o[y], o[x]]), k)
 
     def _native(self, phase: Any, run: _Run, *step: int) -> None:
         """One phase of the batched stepper on ``run``: the first failing FMU raises its error."""

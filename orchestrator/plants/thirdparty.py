@@ -52,16 +52,18 @@ import numpy as np
 
 from ...agents.control.identify import (
     IdentificationError,
-    estimate_initial_state,
+    estimate_operating_point,
     fit_errors,
     identify_from_pulses,
     simulate_lti,
 )
 from ...agents.control.model import Follower, Scenario, frozen_array
 from ...errors import BipformError, ParticipantError
+from .fmu import PlantValueError
 
 if TYPE_CHECKING:
     from .fmu import FmuPlant
+    from .system import SystemPlant
 
 __all__ = [
     "IdentificationError",
@@ -71,6 +73,9 @@ __all__ = [
     "inspect_fmu",
     "inspect_main",
     "check_follower_fmu",
+    "check_follower_plant",
+    "PlantInspection",
+    "follower_plant",
     "identify_follower",
     "check_given_model",
     "resolve_scenario",
@@ -439,7 +444,7 @@ def _general_problems(ins: FmuInspection) -> list[str]:
 
 def _fmu_label(f: Follower) -> str:
     assert f.fmu is not None
-    return f"follower {f.name}: FMU {Path(f.fmu.path).name}"
+    return f"follower {f.name}: {f.fmu.label}"
 
 
 def check_follower_fmu(follower: Follower, Ts: float | None = None) -> FmuInspection:
@@ -449,17 +454,109 @@ def check_follower_fmu(follower: Follower, Ts: float | None = None) -> FmuInspec
     mapping: each of ``fmu.inputs`` an existing scalar Real (FMI 3 Float64) variable of
     causality input, each of ``fmu.outputs`` / ``fmu.states`` one of causality output (or
     local) and not constant, each parameter a Real parameter. With ``Ts``, an FMU that declares
-    a fixed internal step must divide it. Returns the inspection.
+    a fixed internal step must divide it. Returns the inspection (for a plant system: the
+    first component's; :func:`check_follower_plant` returns all of them).
     """
+    return check_follower_plant(follower, Ts).inspections[0][1]
+
+
+@dataclass(frozen=True)
+class PlantInspection:
+    """A follower's FMU(s) checked: each component's inspection and the follower's u variables.
+
+    inspections : ((component name, or "" for a single FMU), inspection) in system order.
+    input_vars : the variables behind u[1..m], in order (their nominal and range scale the
+        identification experiments).
+    """
+
+    inspections: tuple[tuple[str, FmuInspection], ...]
+    input_vars: tuple[VariableInfo, ...]
+
+    @property
+    def can_get_set_state(self) -> bool:
+        return all(ins.can_get_set_state for _, ins in self.inspections)
+
+    @property
+    def generation_tool(self) -> str:
+        tools = dict.fromkeys(ins.generation_tool for _, ins in self.inspections)
+        return ", ".join(t for t in tools if t)
+
+
+def check_follower_plant(follower: Follower, Ts: float | None = None) -> PlantInspection:
+    """:func:`check_follower_fmu` for one FMU or every component of a plant system."""
     ref = follower.fmu
     if ref is None:
         raise ThirdPartyFmuError(f"follower {follower.name}: has no fmu mapping")
     label = _fmu_label(follower)
-    try:
-        ins = inspect_fmu(ref.path)
-    except ThirdPartyFmuError as exc:
-        raise ThirdPartyFmuError(f"follower {follower.name}: {exc}") from None
-    fname = Path(ref.path).name
+    problems: list[str] = []
+    found: list[tuple[str, FmuInspection]] = []
+    if ref.system is None:
+        parts = [
+            ("", ref.path, ref.inputs, ref.outputs, ref.states, [k for k, _ in ref.parameters])
+        ]
+    else:
+        sysm = ref.system
+        parts = []
+        extra = [k for k, _ in ref.parameters]
+        for c in sysm.components:
+
+            def mine(ports: Sequence[Any], c: Any = c) -> list[str]:
+                return [p.variable for p in ports if p.component == c.name]
+
+            parts.append(
+                (
+                    c.name,
+                    c.path,
+                    mine(sysm.inputs)
+                    + [x.dst.variable for x in sysm.connections if x.dst.component == c.name],
+                    list(  # an output may feed y and connections: checked once
+                        dict.fromkeys(
+                            mine(sysm.outputs)
+                            + [
+                                x.src.variable
+                                for x in sysm.connections
+                                if x.src.component == c.name
+                            ]
+                        )
+                    ),
+                    mine(sysm.states),
+                    [k for k, _ in c.parameters]
+                    + [k.split(".", 1)[1] for k in extra if k.split(".", 1)[0] == c.name],
+                )
+            )
+    for comp, fpath, ins_, outs, states, params in parts:
+        try:
+            ins = inspect_fmu(fpath)
+        except ThirdPartyFmuError as exc:
+            raise ThirdPartyFmuError(f"follower {follower.name}: {exc}") from None
+        found.append((comp, ins))
+        where = f"component {comp}: " if comp else ""
+        problems += [where + p for p in _mapping_problems(ins, ins_, outs, states, params, Ts)]
+    if problems:
+        raise ThirdPartyFmuError(f"{label} cannot be used: " + "; ".join(problems))
+    by_comp = dict(found)
+    input_vars = []
+    if ref.system is None:
+        names = [("", v) for v in ref.inputs]
+    else:
+        names = [(p.component, p.variable) for p in ref.system.inputs]
+    for comp, nm in names:
+        v = by_comp[comp].variable(nm)
+        assert v is not None  # checked above
+        input_vars.append(v)
+    return PlantInspection(inspections=tuple(found), input_vars=tuple(input_vars))
+
+
+def _mapping_problems(
+    ins: FmuInspection,
+    inputs: Sequence[str],
+    outputs: Sequence[str],
+    states: Sequence[str],
+    parameters: Sequence[str],
+    Ts: float | None,
+) -> list[str]:
+    """Every problem of mapping these variables of one FMU (interface problems included)."""
+    fname = Path(ins.path).name
     problems = list(_general_problems(ins))
     if ins.co_simulation:
         problems = [p for p in problems if "real-valued" not in p and "only array" not in p]
@@ -501,10 +598,10 @@ def check_follower_fmu(follower: Follower, Ts: float | None = None) -> FmuInspec
                         "cannot respond to the input"
                     )
 
-        check(ref.inputs, "inputs", ("input",))
-        check(ref.outputs, "outputs", ("output", "local"))
-        check(ref.states, "states", ("output", "local"))
-        check([k for k, _ in ref.parameters], "parameters", ("parameter", "input"))
+        check(inputs, "inputs", ("input",))
+        check(outputs, "outputs", ("output", "local"))
+        check(states, "states", ("output", "local"))
+        check(parameters, "parameters", ("parameter", "input"))
         if Ts is not None and ins.fixed_step:
             ratio = Ts / ins.fixed_step
             if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
@@ -512,12 +609,52 @@ def check_follower_fmu(follower: Follower, Ts: float | None = None) -> FmuInspec
                     f"{fname} declares a fixed internal step {ins.fixed_step:g} s "
                     f"that does not divide Ts = {Ts:g} s"
                 )
-    if problems:
-        raise ThirdPartyFmuError(f"{label} cannot be used: " + "; ".join(problems))
-    return ins
+    return problems
 
 
 # ---------------------------------------------------------------------------- experiments
+
+
+#: what to change when identification diverges (the FMU's outputs blow up or the fit fails)
+_DIVERGE_HINT = (
+    "the plant is unstable or its integration is (a stiff model integrated explicitly at "
+    "Ts = {Ts:g} s) -- use a smaller Ts (run.Ts) or fewer steps (fmu.identify_steps), "
+    "another operating point (fmu.u_op, at an equilibrium), or other FMU parameters "
+    "(fmu.parameters)"
+)
+
+
+def follower_plant(follower: Follower, Ts: float, *, states: bool = True) -> FmuPlant | SystemPlant:
+    """The lock-step plant of a third-party follower: its FMU, or its plant system.
+
+    ``states``: also read the mapped states (law (16)); not set up yet.
+    """
+    from .fmu import FmuPlant
+    from .system import PlantSystem, SystemPlant
+
+    ref = follower.fmu
+    if ref is None:
+        raise ThirdPartyFmuError(f"follower {follower.name}: has no fmu mapping")
+    if ref.system is not None:
+        sysm = ref.system
+        if not states and sysm.states:
+            sysm = PlantSystem(
+                components=sysm.components,
+                connections=sysm.connections,
+                inputs=sysm.inputs,
+                outputs=sysm.outputs,
+            )
+        return SystemPlant(sysm, follower.name, Ts=Ts, start_values=dict(ref.parameters))
+    return FmuPlant(
+        ref.path,
+        follower.name,
+        inputs=list(ref.inputs),
+        outputs=list(ref.outputs),
+        states=list(ref.states) if states else [],
+        Ts=Ts,
+        start_values=dict(ref.parameters),
+        has_feedthrough=True,
+    )
 
 
 class _Rig:
@@ -533,25 +670,13 @@ class _Rig:
         self.use_state = use_state
         assert follower.fmu is not None
         self.p = len(follower.fmu.outputs)
-        self.plant: FmuPlant | None = None
+        self.plant: FmuPlant | SystemPlant | None = None
         self.state: Any = None
         self.note = ""
         self.experiments = 0
 
-    def _new_plant(self) -> FmuPlant:
-        from .fmu import FmuPlant
-
-        ref = self.f.fmu
-        assert ref is not None
-        p = FmuPlant(
-            ref.path,
-            self.f.name,
-            inputs=list(ref.inputs),
-            outputs=list(ref.outputs),
-            Ts=self.Ts,
-            start_values=dict(ref.parameters),
-            has_feedthrough=True,
-        )
+    def _new_plant(self) -> FmuPlant | SystemPlant:
+        p = follower_plant(self.f, self.Ts, states=False)
         p.setup()
         return p
 
@@ -575,6 +700,12 @@ class _Rig:
                 p.set_inputs(U[k])
                 Y[k] = p.get_outputs()
                 p.do_step(k)
+        except PlantValueError as exc:
+            raise IdentificationError(
+                f"{_fmu_label(self.f)}: identification diverged: experiment '{label}': "
+                f"{exc.variable!r} = {exc.value!r} at step {exc.step} "
+                f"(t = {(exc.step or 0) * self.Ts:g} s); {_DIVERGE_HINT.format(Ts=self.Ts)}"
+            ) from None
         except ParticipantError as exc:
             raise ParticipantError(
                 f"{_fmu_label(self.f)}: identification experiment '{label}' failed: {exc}",
@@ -606,15 +737,13 @@ class _Rig:
 
 
 def _input_scales(
-    ins: FmuInspection, inputs: Sequence[str], u_op: np.ndarray
+    variables: Sequence[VariableInfo], u_op: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(pulse amplitudes a_j, validation amplitudes v_j) from each input's nominal and range."""
-    a = np.empty(len(inputs))
-    v = np.empty(len(inputs))
-    for j, nm in enumerate(inputs):
-        var = ins.variable(nm)
-        if var is None:  # check_follower_fmu refused it already
-            raise IdentificationError(f"input {nm!r}: no such variable")
+    a = np.empty(len(variables))
+    v = np.empty(len(variables))
+    for j, var in enumerate(variables):
+        nm = var.name
         scale = 1.0
         if var.nominal not in (None, ""):
             try:
@@ -664,15 +793,21 @@ def _run_all(rig: _Rig, K: int, u_op: np.ndarray, a: np.ndarray, U_val: np.ndarr
     return base, pulses, Y_val
 
 
-def _report_base(follower: Follower, Ts: float, ins: FmuInspection) -> dict[str, Any]:
+def _report_base(follower: Follower, Ts: float, ins: PlantInspection) -> dict[str, Any]:
     from ...fmus.builder import fmu_sha256
 
     ref = follower.fmu
     assert ref is not None
+    out: dict[str, Any] = {}
+    if ref.system is not None:
+        out["components"] = {
+            c.name: {"fmu": c.path, "fmu_file": Path(c.path).name, "sha256": fmu_sha256(c.path)}
+            for c in ref.system.components
+        }
+    else:
+        out.update(fmu=str(ref.path), fmu_file=Path(ref.path).name, sha256=fmu_sha256(ref.path))
     return {
-        "fmu": str(ref.path),
-        "fmu_file": Path(ref.path).name,
-        "sha256": fmu_sha256(ref.path),
+        **out,
         "generation_tool": ins.generation_tool,
         "Ts": float(Ts),
         "inputs": list(ref.inputs),
@@ -701,7 +836,7 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
     if ref is None:
         raise ThirdPartyFmuError(f"follower {follower.name}: has no fmu mapping to identify")
     label = _fmu_label(follower)
-    ins = check_follower_fmu(follower, Ts)
+    ins = check_follower_plant(follower, Ts)
     if ref.states:
         raise IdentificationError(
             f'{label}: fmu.states cannot be used with model = "identify": an identified '
@@ -713,7 +848,7 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         raise IdentificationError(f"{label}: fmu.identify_steps = {K} is too short (>= 8)")
     u_op = np.zeros(m) if ref.u_op is None else np.asarray(ref.u_op, dtype=float)
     try:
-        a, v_amp = _input_scales(ins, ref.inputs, u_op)
+        a, v_amp = _input_scales(ins.input_vars, u_op)
     except IdentificationError as exc:
         raise IdentificationError(f"{label}: {exc}") from None
     U_val = _validation_input(K, u_op, v_amp, seed)
@@ -763,15 +898,32 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         A, B, C, D, info = identify_from_pulses(markov, order=ref.order)
     except IdentificationError as exc:
         raise IdentificationError(f"{label}: {exc}") from None
+    except np.linalg.LinAlgError as exc:
+        peak_all = float(np.max(np.abs(np.concatenate([base, *[y for pr in pulses for y in pr]]))))
+        raise IdentificationError(
+            f"{label}: identification diverged: {exc} on pulse responses reaching "
+            f"{float(np.max(np.abs(markov))):.3g} (outputs up to {peak_all:.3g}) in {K} steps; "
+            + _DIVERGE_HINT.format(Ts=Ts)
+        ) from None
 
-    # x0: the model state that explains the free run at u_op (zero for a plant at rest)
-    base_U = np.repeat(u_op[None, :], K, axis=0)
-    x0 = estimate_initial_state(A, B, C, D, base_U, base)
-    free = simulate_lti(A, B, C, D, np.zeros_like(base_U), x0)
-    if float(np.linalg.norm(free)) <= 1e-9 * max(float(np.linalg.norm(Y_val)), 1e-300):
-        x0 = np.zeros(A.shape[0])
-    errs = fit_errors(A, B, C, D, U_val, Y_val, x0)
+    # the operating point: x0 and y_op explaining the free run at u_op (both zero for a plant
+    # at rest at zero); the model is in deviations u - u_op, y - y_op
+    try:
+        x0, y_op, free_res = estimate_operating_point(
+            A, C, base, None if ref.y_op is None else np.asarray(ref.y_op, dtype=float)
+        )
+        free = simulate_lti(A, B, C, D, np.zeros((K, m)), x0)
+        if float(np.linalg.norm(free)) <= 1e-9 * max(float(np.linalg.norm(Y_val)), 1e-300):
+            x0 = np.zeros(A.shape[0])
+        errs = fit_errors(A, B, C, D, U_val - u_op[None, :], Y_val - y_op[None, :], x0)
+    except np.linalg.LinAlgError as exc:
+        raise IdentificationError(
+            f"{label}: identification diverged: {exc} on outputs reaching "
+            f"{float(np.max(np.abs(np.concatenate([base, Y_val])))):.3g}; "
+            + _DIVERGE_HINT.format(Ts=Ts)
+        ) from None
     fit = float(np.max(errs))
+    drift = float(np.max(np.abs(base - base[0])))
     report = _report_base(follower, Ts, ins)
     report.update(
         model="identified",
@@ -782,8 +934,11 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         markov_error=info.markov_error,
         identify_steps=K,
         u_op=[float(v) for v in u_op],
-        y_op=[float(v) for v in base[0]],
-        free_run_drift=float(np.max(np.abs(base - base[0]))),
+        y_op=[float(v) for v in y_op],
+        y_op_source="given" if ref.y_op is not None else "identified",
+        free_run_start=[float(v) for v in base[0]],
+        free_run_drift=drift,
+        free_run_residual=free_res,
         pulse_amplitude=[float(v) for v in a],
         validation_amplitude=[float(v) for v in v_amp],
         validation_seed=int(seed),
@@ -796,13 +951,27 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         elapsed_s=time.perf_counter() - t0,
     )
     if not math.isfinite(fit) or fit > ref.max_fit_error:
+        sv = info.hankel_sv
+        tail = f"{sv[info.order] / sv[0]:.2g}" if len(sv) > info.order and sv[0] > 0 else "0"
         raise IdentificationError(
-            f"{label}: the identified model (order {info.order}, {info.order_rule}) fits the "
-            f"validation run with a normalised RMS error of {fit:.3g} (worst output "
-            f"{ref.outputs[int(np.argmax(errs))]!r}) > fmu.max_fit_error = {ref.max_fit_error:g}; "
-            "the plant is too nonlinear over the validation range or needs another order "
-            "(fmu.order, fmu.u_op, fmu.identify_steps), or raise fmu.max_fit_error"
+            f"{label}: the identified model (order {info.order}, {info.order_rule}; next "
+            f"Hankel singular value {tail} of the first) fits the validation run with a "
+            f"normalised RMS error of {fit:.3g} (worst output "
+            f"{ref.outputs[int(np.argmax(errs))]!r}) > fmu.max_fit_error = {ref.max_fit_error:g}. "
+            f"Found: operating point u_op = {_fmt(u_op)}, y_op = {_fmt(y_op)} "
+            f"({'given' if ref.y_op is not None else 'identified'}); the free run at u_op "
+            f"starts at {_fmt(base[0])} and drifts by {drift:.3g} (model residual "
+            f"{free_res:.2g}); the Markov-parameter error of the model is "
+            f"{info.markov_error:.2g}. The plant is nonlinear over the validation range "
+            f"(+- {_fmt(v_amp)} around u_op), or needs another order (fmu.order), "
+            "operating point (fmu.u_op, fmu.y_op) or experiment length (fmu.identify_steps); "
+            "or raise fmu.max_fit_error"
         )
+    ops: dict[str, Any] = {}
+    if np.any(u_op != 0):
+        ops["u_op"] = frozen_array(u_op)
+    if np.any(y_op != 0):
+        ops["y_op"] = frozen_array(y_op)
     return dataclasses.replace(
         follower,
         A=frozen_array(A),
@@ -811,7 +980,12 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         D=frozen_array(D),
         x0=frozen_array(x0),
         fit=report,
+        **ops,
     )
+
+
+def _fmt(v: Any) -> str:
+    return "[" + ", ".join(f"{float(x):.4g}" for x in np.atleast_1d(v)) + "]"
 
 
 def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follower:
@@ -825,7 +999,7 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
     if ref is None:
         raise ThirdPartyFmuError(f"follower {follower.name}: has no fmu mapping to check")
     label = _fmu_label(follower)
-    ins = check_follower_fmu(follower, Ts)
+    ins = check_follower_plant(follower, Ts)
     m, p, K = len(ref.inputs), len(ref.outputs), int(ref.identify_steps)
     if follower.m != m or follower.p != p:
         raise IdentificationError(
@@ -834,7 +1008,7 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         )
     u_op = np.zeros(m) if ref.u_op is None else np.asarray(ref.u_op, dtype=float)
     try:
-        _, v_amp = _input_scales(ins, ref.inputs, u_op)
+        _, v_amp = _input_scales(ins.input_vars, u_op)
     except IdentificationError as exc:
         raise IdentificationError(f"{label}: {exc}") from None
     U_val = _validation_input(K, u_op, v_amp, seed)
@@ -843,7 +1017,15 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         Y_val = rig.run(U_val, "validation of the given model")
     finally:
         rig.close()
-    errs = fit_errors(follower.A, follower.B, follower.C, follower.D, U_val, Y_val, follower.x0)
+    errs = fit_errors(
+        follower.A,
+        follower.B,
+        follower.C,
+        follower.D,
+        U_val - follower.u_offset[None, :],
+        Y_val - follower.y_offset[None, :],
+        follower.x0,
+    )
     fit = float(np.max(errs))
     report = _report_base(follower, Ts, ins)
     report.update(
@@ -851,6 +1033,7 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         order=follower.n,
         identify_steps=K,
         u_op=[float(v) for v in u_op],
+        y_op=[float(v) for v in follower.y_offset],
         validation_amplitude=[float(v) for v in v_amp],
         validation_seed=int(seed),
         fit_error=fit,
@@ -908,6 +1091,8 @@ def identification_metadata(scenario: Scenario) -> dict[str, str]:
                     "D": f.D.tolist(),
                     "x0": f.x0.tolist(),
                     "fit": f.fit,
+                    **({"u_op": f.u_op.tolist()} if f.u_op is not None else {}),
+                    **({"y_op": f.y_op.tolist()} if f.y_op is not None else {}),
                 },
                 sort_keys=True,
             )
@@ -928,6 +1113,8 @@ def apply_identification(scenario: Scenario, metadata: dict[str, str]) -> Scenar
                 D=frozen_array(d["D"], 2),
                 x0=frozen_array(d["x0"]),
                 fit=d.get("fit"),
+                u_op=frozen_array(d["u_op"]) if "u_op" in d else None,
+                y_op=frozen_array(d["y_op"]) if "y_op" in d else None,
             )
         out.append(f)
     return dataclasses.replace(scenario, followers=tuple(out))

@@ -1,0 +1,295 @@
+"""Physical third-party FMUs as followers: operating points, failing plants, several FMUs per
+follower, static plants (issue 19).
+
+The FMUs are built here by pythonfmu from tests/thirdparty/: ``axis`` (a mass-spring-damper
+axis with Modelica-like names, a rest position away from zero and explicit-Euler internals),
+``actuator`` (a first-order lag) and ``gain`` (y = D u + offset, no state). Every expected
+model is derived independently from the FMU's documented equations (Euler is exactly linear).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bipform.agents.control.identify import IdentificationError, markov_parameters
+from bipform.agents.control.model import FmuRef, Follower, frozen_array
+
+THIRDPARTY = Path(__file__).resolve().parent / "thirdparty"
+TS = 0.1
+
+
+def _build(model: str, outdir: Path, *, state: bool = True) -> Path:
+    from pythonfmu import FmuBuilder
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    options = {"canGetAndSetFMUstate": True} if state else {}
+    return Path(FmuBuilder.build_FMU(THIRDPARTY / f"{model}.py", dest=outdir, **options))
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory):
+    pytest.importorskip("pythonfmu")
+    root = tmp_path_factory.mktemp("physical")
+    return {m: _build(m, root) for m in ("axis", "actuator", "gain")}
+
+
+def _follower(name="veh", p=1, **ref) -> Follower:
+    z = frozen_array(np.zeros((0, 0)))
+    return Follower(
+        name=name,
+        A=z,
+        B=z,
+        C=z,
+        D=z,
+        x0=frozen_array([]),
+        delta=frozen_array(np.zeros(p)),
+        fmu=FmuRef(**ref),
+    )
+
+
+def _axis_euler(m=1.0, c=2.0, d=0.8, substeps=20, Ts=TS):
+    """The exact discrete model of the axis FMU at Ts (deviation state [s - s0, v])."""
+    h = Ts / substeps
+    E = np.array([[1.0, h], [-h * c / m, 1.0 - h * d / m]])
+    F = np.array([[0.0], [h / m]])
+    A = np.linalg.matrix_power(E, substeps)
+    B = sum(np.linalg.matrix_power(E, j) for j in range(substeps)) @ F
+    return A, B, np.array([[1.0, 0.0]]), np.zeros((1, 1))
+
+
+# ------------------------------------------------------------------------------- (1) operating points
+
+
+def test_offset_plant_identified_with_its_operating_point(fmus):
+    from bipform.orchestrator.plants.thirdparty import identify_follower
+
+    f = _follower(
+        path=str(fmus["axis"]),
+        inputs=("force.f",),
+        outputs=("mass.s",),
+        parameters=(("spring.s_rel0", 1.5),),
+    )
+    got = identify_follower(f, TS)
+    assert got.y_op is not None and got.u_op is None
+    np.testing.assert_allclose(got.y_op, [1.5], atol=1e-12)
+    assert np.all(got.x0 == 0)  # it rests at its equilibrium
+    A, B, C, D = _axis_euler()
+    h_ref = markov_parameters(A, B, C, D, 60)
+    h_got = markov_parameters(got.A, got.B, got.C, got.D, 60)
+    assert np.max(np.abs(h_got - h_ref)) / np.max(np.abs(h_ref)) < 1e-6
+    assert got.fit["fit_error"] < 1e-6
+    assert got.fit["y_op"] == pytest.approx([1.5])
+    assert got.fit["y_op_source"] == "identified"
+
+
+def test_operating_point_given_u_op_shifts_the_equilibrium(fmus):
+    from bipform.orchestrator.plants.thirdparty import identify_follower
+
+    # at u_op = 2 N the spring (c = 2) settles 1 m further out: y_op = s0 + u_op / c,
+    # but the free run starts at s0, so the model needs x0 (a transient) and y_op together
+    f = _follower(
+        path=str(fmus["axis"]),
+        inputs=("force.f",),
+        outputs=("mass.s",),
+        parameters=(("spring.s_rel0", 1.5),),
+        u_op=(2.0,),
+        identify_steps=400,
+    )
+    got = identify_follower(f, TS)
+    np.testing.assert_allclose(got.u_op, [2.0])
+    np.testing.assert_allclose(got.y_op, [2.5], rtol=1e-6)
+    assert got.fit["fit_error"] < 1e-6
+
+
+def test_given_y_op_that_is_wrong_is_refused_with_what_was_found(fmus):
+    from bipform.orchestrator.plants.thirdparty import identify_follower
+
+    f = _follower(
+        path=str(fmus["axis"]),
+        inputs=("force.f",),
+        outputs=("mass.s",),
+        parameters=(("spring.s_rel0", 1.5),),
+        y_op=(0.0,),
+    )
+    with pytest.raises(IdentificationError) as ei:
+        identify_follower(f, TS)
+    msg = str(ei.value)
+    assert "follower veh: FMU axis.fmu" in msg
+    assert "y_op = [0] (given)" in msg and "starts at [1.5]" in msg
+    assert "too nonlinear" not in msg
+
+
+# ------------------------------------------------------------------------------- (2) failing plants
+
+
+def test_diverging_identification_names_follower_fmu_and_what_to_change(fmus):
+    from bipform.orchestrator.plants.thirdparty import identify_follower
+
+    f = _follower(
+        path=str(fmus["axis"]),
+        inputs=("force.f",),
+        outputs=("mass.s",),
+        parameters=(("spring.c", 1e4), ("substeps", 1.0), ("damper.d", 0.0)),
+    )
+    with pytest.raises(IdentificationError) as ei:
+        identify_follower(f, TS)
+    msg = str(ei.value)
+    assert msg.startswith("follower veh: FMU axis.fmu: identification diverged")
+    assert "smaller Ts" in msg and "fmu.u_op" in msg and "fmu.parameters" in msg
+    assert "SVD did not converge" not in msg or "diverged" in msg
+
+
+def test_non_finite_output_is_a_named_error_at_its_step(fmus):
+    from bipform.orchestrator.plants.fmu import FmuPlant, PlantBatch, PlantValueError
+
+    for native in (True, False):
+        p = FmuPlant(
+            fmus["axis"],
+            "veh",
+            inputs=["force.f"],
+            outputs=["mass.s"],
+            states=["mass.v"],
+            Ts=TS,
+            start_values={"fault.nan_step": 7.0},
+        )
+        p.setup()
+        try:
+            batch = PlantBatch([p], native=native)
+            with pytest.raises(PlantValueError) as ei:
+                for k in range(20):
+                    batch.get()
+                    batch.set_inputs([np.array([0.1])])
+                    batch.do_step(k)
+            e = ei.value
+            assert (e.participant, e.step, e.variable) == ("veh", 7, "mass.s")
+            assert k == 7  # steps 0..6 completed
+            assert str(e).startswith("veh: FMU axis.fmu: output 'mass.s' = nan at step 7")
+        finally:
+            p.terminate()
+
+
+# --------------------------------------------------------------------------- (4) several FMUs
+
+
+def test_system_refuses_loops_and_double_sources():
+    from bipform.orchestrator.plants.system import (
+        AlgebraicLoopError,
+        Component,
+        Connection,
+        PlantSystem,
+        PlantSystemError,
+        Port,
+    )
+
+    comps = (Component("a", "a.fmu"), Component("b", "b.fmu"), Component("c", "c.fmu"))
+    P = Port.parse
+    ok = PlantSystem(
+        comps,
+        (Connection(P("b.y"), P("c.u")), Connection(P("a.y"), P("b.u"))),
+        inputs=(P("a.u"),),
+        outputs=(P("c.y"),),
+    )
+    assert ok.order == ("a", "b", "c")
+    assert P("mass.body.s") == Port("mass", "body.s")  # Modelica names keep their dots
+    with pytest.raises(AlgebraicLoopError) as ei:
+        PlantSystem(
+            comps,
+            (
+                Connection(P("a.y"), P("b.u")),
+                Connection(P("b.y"), P("c.u")),
+                Connection(P("c.y"), P("b.w")),
+            ),
+            inputs=(P("a.u"),),
+            outputs=(P("c.y"),),
+        )
+    assert ei.value.loop == ("b", "c")
+    assert "b -> c -> b" in str(ei.value)
+    with pytest.raises(PlantSystemError, match="already set by u"):
+        PlantSystem(comps, (Connection(P("a.y"), P("b.u")),), inputs=(P("b.u"),))
+    with pytest.raises(PlantSystemError, match="no component 'd'"):
+        PlantSystem(comps, inputs=(P("d.u"),))
+    with pytest.raises(PlantSystemError, match="no '.'"):
+        Component("a.b", "x.fmu")
+
+
+def _two_axes(fmus, **kw):
+    from bipform.orchestrator.plants.system import Component, PlantSystem, Port
+
+    sysm = PlantSystem(
+        (
+            Component("x", str(fmus["axis"]), (("spring.s_rel0", 1.0),)),
+            Component("y", str(fmus["axis"]), (("spring.s_rel0", -2.0), ("mass.m", 2.0))),
+        ),
+        inputs=(Port("x", "force.f"), Port("y", "force.f")),
+        outputs=(Port("x", "mass.s"), Port("y", "mass.s")),
+    )
+    return _follower(
+        p=2,
+        path="",
+        inputs=("x.force.f", "y.force.f"),
+        outputs=("x.mass.s", "y.mass.s"),
+        system=sysm,
+        **kw,
+    )
+
+
+def test_two_siso_fmus_make_one_2d_follower(fmus):
+    from bipform.orchestrator.plants.thirdparty import identify_follower
+
+    got = identify_follower(_two_axes(fmus), TS)
+    assert got.n == 4 and got.m == 2 and got.p == 2
+    np.testing.assert_allclose(got.y_op, [1.0, -2.0], atol=1e-12)
+    Ax, Bx, Cx, Dx = _axis_euler()
+    Ay, By, Cy, Dy = _axis_euler(m=2.0)
+    h = markov_parameters(got.A, got.B, got.C, got.D, 60)
+    hx = markov_parameters(Ax, Bx, Cx, Dx, 60)[:, 0, 0]
+    hy = markov_parameters(Ay, By, Cy, Dy, 60)[:, 0, 0]
+    assert np.max(np.abs(h[:, 0, 0] - hx)) < 1e-6 * np.max(np.abs(hx))
+    assert np.max(np.abs(h[:, 1, 1] - hy)) < 1e-6 * np.max(np.abs(hy))
+    assert np.max(np.abs(h[:, 0, 1])) < 1e-9 and np.max(np.abs(h[:, 1, 0])) < 1e-9
+    assert set(got.fit["components"]) == {"x", "y"}
+
+
+def test_actuator_fmu_drives_a_vehicle_fmu(fmus):
+    from bipform.orchestrator.plants.system import Component, Connection, PlantSystem, Port
+    from bipform.orchestrator.plants.thirdparty import identify_follower
+
+    sysm = PlantSystem(
+        (
+            Component("veh", str(fmus["axis"]), (("spring.s_rel0", 0.0),)),
+            Component("act", str(fmus["actuator"]), (("lag.T", 0.2),)),
+        ),
+        (Connection(Port("act", "y"), Port("veh", "force.f"), factor=3.0, offset=0.0),),
+        inputs=(Port("act", "u"),),
+        outputs=(Port("veh", "mass.s"),),
+    )
+    assert sysm.order == ("act", "veh")
+    f = _follower(path="", inputs=("act.u",), outputs=("veh.mass.s",), system=sysm)
+    got = identify_follower(f, TS)
+    # the chain: actuator lag (Euler, 10 substeps), times 3, into the axis (Euler, 20 substeps)
+    ha = 0.01
+    a_act = (1 - ha / 0.2) ** 10
+    b_act = sum((1 - ha / 0.2) ** j for j in range(10)) * ha / 0.2
+    A, B, C, _ = _axis_euler()
+    Ac = np.block([[np.array([[a_act]]), np.zeros((1, 2))], [3.0 * B, A]])
+    Bc = np.array([[b_act], [0.0], [0.0]])
+    Cc = np.hstack([np.zeros((1, 1)), C])
+    href = markov_parameters(Ac, Bc, Cc, np.zeros((1, 1)), 60)
+    hgot = markov_parameters(got.A, got.B, got.C, got.D, 60)
+    assert got.n == 3
+    assert np.max(np.abs(hgot - href)) < 1e-6 * np.max(np.abs(href))
+
+
+# ------------------------------------------------------------------------------ (6) static plants
+
+
+def test_static_plant_is_identified_with_its_offset(fmus):
+    from bipform.orchestrator.plants.thirdparty import identify_follower
+
+    f = _follower(p=2, path=str(fmus["gain"]), inputs=("u1", "u2"), outputs=("y1", "y2"))
+    got = identify_follower(f, TS)
+    assert got.n == 0
+    np.testing.assert_allclose(got.D, [[2.0, -1.0], [0.0, 1.0]], atol=1e-9)
+    np.testing.assert_allclose(got.y_op, [0.3, -0.1], atol=1e-12)
