@@ -361,7 +361,7 @@ def load_resolved(spec: str, *, quiet: bool = False):
             for f in sc.followers:
                 if f.fit:
                     print(
-                        f"{f.name}: {Path(f.fmu.path).name} model {f.fmu.model}, order {f.n}, "
+                        f"{f.name}: {f.fmu.label} model {f.fmu.model}, order {f.n}, "
                         f"fit error {f.fit.get('fit_error', float('nan')):.3g}",
                         file=sys.stderr,
                     )

@@ -263,6 +263,8 @@ def _rank(M: np.ndarray) -> int:
 
 
 def _unstable_eigs(A: np.ndarray) -> np.ndarray:
+    if A.size == 0:
+        return np.zeros(0, dtype=complex)
     lam = np.linalg.eigvals(A)
     return lam[np.abs(lam) >= SCHUR_MARGIN]
 
@@ -319,6 +321,8 @@ def _schur_check(name: str, agent: int | None, M: np.ndarray, detail: str = "") 
 def _gain_k1(f: Follower, setting: GainSetting) -> np.ndarray:
     if f.K1 is not None:
         return np.asarray(f.K1, dtype=float)
+    if f.n == 0:  # a static plant y = D u: no state to feed back
+        return np.zeros((f.m, 0))
     if setting.method == "lqr":
         Q = np.eye(f.n) if setting.Q is None else _weight(setting.Q, f.n, "design.K1.Q")
         R = np.eye(f.m) if setting.R is None else _weight(setting.R, f.m, "design.K1.R")
@@ -336,6 +340,8 @@ def _gain_k1(f: Follower, setting: GainSetting) -> np.ndarray:
 def _gain_gamma(f: Follower, setting: GainSetting) -> np.ndarray:
     if f.Gamma is not None:
         return np.asarray(f.Gamma, dtype=float)
+    if f.n == 0:  # a static plant: no state to estimate
+        return np.zeros((0, f.p))
     if setting.method == "dare":
         Q = np.eye(f.n) if setting.Q is None else _weight(setting.Q, f.n, "design.Gamma.Q")
         R = np.eye(f.p) if setting.R is None else _weight(setting.R, f.p, "design.Gamma.R")
@@ -405,7 +411,8 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
         i = idx + 1
         if f.needs_model:
             raise DesignError(
-                f"followers[{idx}] ({f.name}): the linear model of {f.fmu.path if f.fmu else '?'} "
+                f"followers[{idx}] ({f.name}): the linear model of its "
+                f"{f.fmu.label if f.fmu else '?'} "
                 "is not identified yet (identify it first: bipform.orchestrator.plants.thirdparty)"
             )
         assumption = _assumption_checks(i, f, S_v, law)
@@ -431,8 +438,8 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
         # Residual of (47) with the gains actually used (B_c = 0 and D_c = 0 of (46)).
         K23u = np.hstack([K2, K3])
         res47 = max(
-            float(np.max(np.abs(X @ S_v - (f.A + f.B @ K1) @ X - f.B @ K23u))),
-            float(np.max(np.abs((f.C + f.D @ K1) @ X + f.D @ K23u - C_v))),
+            float(np.max(np.abs(X @ S_v - (f.A + f.B @ K1) @ X - f.B @ K23u), initial=0.0)),
+            float(np.max(np.abs((f.C + f.D @ K1) @ X + f.D @ K23u - C_v), initial=0.0)),
         )
         checks.append(Check("regulator equations (15) residual", i, res_eq, 1e-8, res_eq < 1e-8))
         checks.append(Check("B_c, D_c of (46) with the gains used", i, res47, 1e-3, res47 < 1e-3))

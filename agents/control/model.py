@@ -138,7 +138,7 @@ class Follower:
     @property
     def needs_model(self) -> bool:
         """True while a third-party FMU's linear model still has to be identified."""
-        return self.A.size == 0
+        return self.D.size == 0  # an identified static plant has A (0, 0) but D (p, m)
 
     @property
     def n(self) -> int:

@@ -186,10 +186,11 @@ def _json_float(v: float | None) -> float | str | None:
 # --------------------------------------------------------------------------- design I/O
 
 
-def _mat(v: Any, rows: int | None = None) -> np.ndarray:
+def _mat(v: Any, rows: int | None = None, cols: int = 0) -> np.ndarray:
     a = np.array(v, dtype=float)
     if a.ndim == 1 and rows is not None:
-        a = a.reshape(rows, -1)
+        # an empty matrix (a static plant: K1 (m, 0), Gamma (0, p)) needs its column count
+        a = a.reshape(rows, cols) if a.size == 0 else a.reshape(rows, -1)
     if a.ndim < 2:
         a = a.reshape(1, -1) if a.ndim == 1 else a.reshape(1, 1)
     return a
@@ -234,7 +235,7 @@ def design_from_json(obj: dict[str, Any]) -> Design:
                 K3=_mat(a["K3"], K1.shape[0]),
                 X=np.zeros((0, 0)),
                 U=np.zeros((0, 0)),
-                Gamma=_mat(a["Gamma"], K1.shape[1]),
+                Gamma=_mat(a["Gamma"], K1.shape[1], np.shape(a["K3"])[-1]),
                 gamma=float(a["gamma"]),
                 mu=float(a["mu"]),
                 d=float(a["d"]),
@@ -312,7 +313,7 @@ class _Worst:
         """res: (K, dim) residuals; valid: (K,) usable steps; ``label`` formats ``{k}``
         (the row index + ``offset``: 1 for residuals of step k + 1 stored at row k)."""
         self.skipped += int((~valid).sum())
-        if not valid.any():
+        if not valid.any() or res.size == 0:  # nothing to compare (a static plant's xhat)
             return
         r = np.where(valid[:, None], res, 0.0)
         r = np.where(np.isnan(r), np.inf, r)

@@ -1105,12 +1105,14 @@ def apply_identification(scenario: Scenario, metadata: dict[str, str]) -> Scenar
     for f in scenario.followers:
         if f.name in metadata and f.needs_model:
             d = json.loads(metadata[f.name])
+            D = frozen_array(d["D"], 2)
+            n = len(d["A"])  # n = 0 (a static plant): B (0, m), C (p, 0) from D's shape
             f = dataclasses.replace(
                 f,
-                A=frozen_array(d["A"], 2),
-                B=frozen_array(d["B"], 2),
-                C=frozen_array(d["C"], 2),
-                D=frozen_array(d["D"], 2),
+                A=frozen_array(np.reshape(d["A"], (n, n)), 2),
+                B=frozen_array(np.reshape(d["B"], (n, D.shape[1])), 2),
+                C=frozen_array(np.reshape(d["C"], (D.shape[0], n)), 2),
+                D=D,
                 x0=frozen_array(d["x0"]),
                 fit=d.get("fit"),
                 u_op=frozen_array(d["u_op"]) if "u_op" in d else None,
