@@ -589,9 +589,13 @@ def _summary(res, out: str) -> str:
     if res.steps_per_second:
         lines.append(f"rate: {res.steps_per_second:,.0f} steps/s")
     if res.max_error_final is not None:
+        from .observers import FORMATION_TOL, THIRDPARTY_TOL
+
         lines.append(
             f"final max_i |e_i|: {res.max_error_final:.3e}   formation "
             + ("converged" if res.converged else "NOT converged")
+            + f" (max|e_i| < {FORMATION_TOL:g}; third-party plants < {THIRDPARTY_TOL:g}, as "
+            "bipform verify)"
         )
     rej = res.stats.get("rejected") if isinstance(res.stats, dict) else None
     if rej:

@@ -37,7 +37,7 @@ from ..agents.control.design import design as make_design
 from ..agents.control.laws import agent_configs
 from ..agents.control.model import Law, Scenario
 from ..errors import BipformError
-from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord
+from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord, formation_converged
 from .plants.fmu import FmuPlant, Plant, PlantBatch, fmu_variables
 from .transport import AgentReply, ControllerTransport, LocalTransport, RunSetup
 
@@ -366,8 +366,12 @@ def run(
         finally:
             for p in [leader, *fol]:
                 p.terminate()
-            if result.max_error_final is not None:
-                result.converged = bool(result.max_error_final < 1e-6)
+            if result.max_error_final is not None and last_e is not None:
+                # the rule bipform verify applies (third-party plants: THIRDPARTY_TOL)
+                result.converged = formation_converged(
+                    [float(np.max(np.abs(v), initial=0.0)) for v in last_e],
+                    [f.fmu is not None for f in scenario.followers],
+                )
             for ob in started:
                 ob.finish(result)
     return result

@@ -8,6 +8,8 @@ error, Ctrl-C). Time is the integer step k; seconds are ``k * info.Ts``, nanosec
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -16,7 +18,16 @@ import numpy as np
 from ..agents.control.design import Design
 from ..agents.control.model import Law, Scenario
 
-__all__ = ["FmuInfo", "RunInfo", "StepRecord", "RunResult", "Observer"]
+__all__ = [
+    "FmuInfo",
+    "RunInfo",
+    "StepRecord",
+    "RunResult",
+    "Observer",
+    "FORMATION_TOL",
+    "THIRDPARTY_TOL",
+    "formation_converged",
+]
 
 
 @dataclass(frozen=True)
@@ -82,6 +93,21 @@ class RunResult:
     converged: bool | None = None
     steps_per_second: float | None = None
     log_path: str | None = None
+
+
+#: "converged": max_i |e_i(K-1)| below this for bipform's own plants (run summary = verify)
+FORMATION_TOL = 1e-6
+#: ... and below this for third-party plants (identified models: a nonlinear plant keeps a
+#: residual); ``bipform verify --tol-thirdparty`` defaults to it
+THIRDPARTY_TOL = 0.1
+
+
+def formation_converged(final_errors: Sequence[float], third_party: Sequence[bool]) -> bool:
+    """The one rule of "formation converged": each agent's max|e_i(K-1)| below its tolerance."""
+    return all(
+        math.isfinite(e) and e < (THIRDPARTY_TOL if tp else FORMATION_TOL)
+        for e, tp in zip(final_errors, third_party, strict=True)
+    )
 
 
 class Observer(Protocol):

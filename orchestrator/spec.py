@@ -605,6 +605,15 @@ def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
     )
 
 
+def _toml_key(key: str) -> str:
+    """A TOML key: bare when it can be (letters, digits, '_', '-'), else quoted."""
+    return (
+        key
+        if key and key.replace("_", "").replace("-", "").isalnum() and key.isascii()
+        else (_toml_value(key))
+    )
+
+
 def _follower_name(cx: _Ctx, ft: Any, path: str, idx: int, names: set[str]) -> str:
     """Every follower's name: letters, digits, '_' or '-' (it names files and key segments)."""
     name = ft.get("name", f"follower_{idx + 1}")
@@ -902,7 +911,9 @@ def scenario_to_toml(sc: Scenario) -> str:
                 parts.append(f"states = {_toml_value(list(r.states))}")
             if r.parameters:
                 parts.append(
-                    "parameters = { " + ", ".join(f"{k} = {v!r}" for k, v in r.parameters) + " }"
+                    "parameters = { "
+                    + ", ".join(f"{_toml_key(k)} = {v!r}" for k, v in r.parameters)
+                    + " }"
                 )
             for key in ("u_op", "y_op"):
                 if getattr(r, key) is not None:
@@ -915,7 +926,7 @@ def scenario_to_toml(sc: Scenario) -> str:
                     if c.parameters:
                         cp.append(
                             "parameters = { "
-                            + ", ".join(f"{_toml_value(k)} = {v!r}" for k, v in c.parameters)
+                            + ", ".join(f"{_toml_key(k)} = {v!r}" for k, v in c.parameters)
                             + " }"
                         )
                     comps.append("{ " + ", ".join(cp) + " }")

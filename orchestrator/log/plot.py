@@ -281,8 +281,12 @@ def plot_log(
     )
     # third-party plants have no recorded state (and a static plant none at all): no estimator
     # error to draw for them (NaN: no line); the figure only when some agent has one
-    has_est = [S.xhat[i].shape == S.x[i].shape and S.x[i].shape[1] > 0 for i in range(S.N)]
-    if S.law == "output" and any(has_est):
+    has_est = (
+        [S.xhat[i].shape == S.x[i].shape and S.x[i].shape[1] > 0 for i in range(S.N)]
+        if S.law == "output"
+        else []
+    )
+    if any(has_est):
         est = [
             S.xhat[i] - S.x[i] if has_est[i] else np.full((S.x[i].shape[0], 1), np.nan)
             for i in range(S.N)

@@ -59,6 +59,7 @@ from ...agents.control.design import AgentGains, Design
 from ...agents.control.design import design as make_design
 from ...agents.control.graph import SignedGraph
 from ...agents.control.refsim import simulate
+from ..observers import FORMATION_TOL, THIRDPARTY_TOL
 from .mcaplog import LogData, LogError, expected_topics, read_log
 
 __all__ = [
@@ -346,7 +347,7 @@ class _Ctx:
         rate_margin: float,
         rel: float,
         law_tol: float,
-        tol_thirdparty: float = 0.1,
+        tol_thirdparty: float = THIRDPARTY_TOL,
     ) -> None:
         self.log = log
         self.tol = tol
@@ -587,12 +588,15 @@ def _check_formation(c: _Ctx) -> Check:
         return Check("formation", False, "no formation error recorded")
     tp = sorted(c.third_party)
     tp_fail = []
+    tp_final: dict[int, float] = {}
     for i in tp:
         e = c.sig(i, "e")
         v = float(np.max(np.abs(e[k]))) if e.shape[1] else 0.0
+        tp_final[i] = v
         if not (math.isfinite(v) and v < c.tol_thirdparty):
             tp_fail.append((i, v))
     own = c.own() or list(range(1, c.N + 1))
+    only_tp = not c.own()
     es = [c.sig(i, "e") for i in own]
     with np.errstate(invalid="ignore"):
         m = np.full(c.K, np.nan)
@@ -604,7 +608,8 @@ def _check_formation(c: _Ctx) -> Check:
     floor = 1e3 * EPS * _output_scale(c)
     rate, window = decay_rate(m[: k + 1], floor)
     bound = slow + c.rate_margin
-    conv = math.isfinite(final) and final < c.tol
+    # every agent third-party: the figure is theirs, judged by --tol-thirdparty (not --tol)
+    conv = math.isfinite(final) and final < (c.tol_thirdparty if only_tp else c.tol)
     if rate is None:
         rate_ok = True
         rate_txt = "at round-off from the start"
@@ -615,11 +620,17 @@ def _check_formation(c: _Ctx) -> Check:
     figure = f"max|e(k={k})| = {final:.3g}"
     detail = f"{rate_txt}; slowest mode {slow:.4g} (+ margin {c.rate_margin:g}); tol {c.tol:g}"
     if tp:
-        detail += f"; third-party agents {tp} (not in the figure): tol {c.tol_thirdparty:g}" + (
-            f", FAIL {[(i, round(v, 4)) for i, v in tp_fail]}" if tp_fail else ", pass"
+        where = "all agents: the figure" if only_tp else "not in the figure"
+        detail += (
+            f"; third-party agents {tp} ({where}): tol {c.tol_thirdparty:g}, max|e_i| "
+            + ", ".join(f"{i}: {v:.3g}" for i, v in tp_final.items())
+            + (f", FAIL {[(i, round(v, 4)) for i, v in tp_fail]}" if tp_fail else ", pass")
         )
     if not conv:
-        detail = f"not converged: {final:.3g} >= tol {c.tol:g}; " + detail
+        detail = (
+            f"not converged: {final:.3g} >= tol {c.tol_thirdparty if only_tp else c.tol:g}; "
+            + detail
+        )
     elif not rate_ok:
         detail = f"decays slower than the certificate: {rate:.4g} > {bound:.4g}; " + detail
     extra = {
@@ -628,6 +639,9 @@ def _check_formation(c: _Ctx) -> Check:
         "slowest_mode": slow,
         "bound": bound,
         "final_step": k,
+        "third_party": {str(i): _json_float(v) for i, v in tp_final.items()},
+        "tol": c.tol,
+        "tol_thirdparty": c.tol_thirdparty,
     }
     return Check(
         "formation", conv and rate_ok and not tp_fail, figure, detail, value=final, extra=extra
@@ -1125,11 +1139,11 @@ _CHECKS: dict[str, Callable[[_Ctx], Check]] = {
 def verify_data(
     log: LogData,
     *,
-    tol: float = 1e-6,
+    tol: float = FORMATION_TOL,
     rate_margin: float = 0.1,
     rel: float = 1e-9,
     law_tol: float = 1e-12,
-    tol_thirdparty: float = 0.1,
+    tol_thirdparty: float = THIRDPARTY_TOL,
     debug: bool = False,
 ) -> Report:
     """Run every check on an already read log (see the module docstring)."""
@@ -1177,7 +1191,7 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--tol",
         type=float,
-        default=1e-6,
+        default=FORMATION_TOL,
         help="final formation / observer / estimator error bound (default 1e-6)",
     )
     ap.add_argument(
@@ -1201,7 +1215,7 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--tol-thirdparty",
         type=float,
-        default=0.1,
+        default=THIRDPARTY_TOL,
         help="final formation error bound of agents whose plant is a third-party FMU "
         "(identified, possibly nonlinear; default 0.1)",
     )
