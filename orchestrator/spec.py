@@ -562,7 +562,9 @@ def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
         names[key] = tuple(raw)
     if not names["inputs"]:
         raise cx.fail(f"{path}.inputs", "expected at least one input variable (u)")
-    if len(names["outputs"]) != p:
+    # an FMI 3 array name carries several values: the exact count (p) is checked against
+    # the FMU before anything runs (thirdparty.check_follower_plant)
+    if len(names["outputs"]) > p:
         raise cx.fail(
             f"{path}.outputs",
             f"expected {p} output variables (p = {p}), got {len(names['outputs'])}",
@@ -579,7 +581,7 @@ def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
         order = int(cx.number(order, f"{path}.order", positive=True, integer=True))
     u_op = obj.get("u_op")
     if u_op is not None:
-        u_op = tuple(float(v) for v in cx.vector(u_op, f"{path}.u_op", len(names["inputs"])))
+        u_op = tuple(float(v) for v in cx.vector(u_op, f"{path}.u_op", None))
     y_op = obj.get("y_op")
     if y_op is not None:
         y_op = tuple(float(v) for v in cx.vector(y_op, f"{path}.y_op", p))

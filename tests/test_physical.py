@@ -293,3 +293,78 @@ def test_static_plant_is_identified_with_its_offset(fmus):
     assert got.n == 0
     np.testing.assert_allclose(got.D, [[2.0, -1.0], [0.0, 1.0]], atol=1e-9)
     np.testing.assert_allclose(got.y_op, [0.3, -0.1], atol=1e-12)
+
+
+# ------------------------------------------------------------------------------- (3) FMI 3 arrays
+
+
+@pytest.fixture(scope="module")
+def fmi3(tmp_path_factory):
+    pytest.importorskip("pythonfmu3")
+    from pythonfmu3 import FmuBuilder
+
+    root = tmp_path_factory.mktemp("fmi3")
+    return Path(FmuBuilder.build_FMU(THIRDPARTY / "lag3.py", dest=root))
+
+
+def _lag_model(T=0.5, Ts=TS, n=2):
+    h = Ts / 10
+    a = (1 - h / T) ** 10
+    b = 1 - a  # unit DC gain: sum_j (1 - h/T)^j h / T
+    return a * np.eye(n), b * np.eye(n), np.eye(n), np.zeros((n, n))
+
+
+def test_fmi3_array_dimensions_from_a_structural_parameter(fmi3, capsys):
+    from bipform.orchestrator.plants.thirdparty import inspect_fmu, inspect_main
+
+    ins = inspect_fmu(fmi3)
+    assert ins.variable("u").shape == (2,) and ins.variable("y0").shape == (2,)
+    assert inspect_main([str(fmi3)]) == 0
+    out = capsys.readouterr().out
+    assert "Float64[2]" in out and "[-1]" not in out
+    assert "real inputs (u): u[2]" in out
+
+
+@pytest.mark.parametrize(
+    "inputs, outputs", [(("u",), ("y",)), (("u[1]", "u[2]"), ("y[2]", "y[1]"))]
+)
+def test_fmi3_arrays_whole_or_by_element_are_identified(fmi3, inputs, outputs):
+    from bipform.orchestrator.plants.thirdparty import identify_follower
+
+    got = identify_follower(_follower(p=2, path=str(fmi3), inputs=inputs, outputs=outputs), TS)
+    A, B, C, D = _lag_model()
+    if outputs[0] == "y[2]":  # y reordered: swap the outputs of the reference
+        C = C[::-1]
+    y0 = np.array([0.5, -0.5]) if outputs[0] == "y" else np.array([-0.5, 0.5])
+    np.testing.assert_allclose(got.y_op, y0, atol=1e-12)
+    h = markov_parameters(got.A, got.B, got.C, got.D, 40)
+    href = markov_parameters(A, B, C, D, 40)
+    assert np.max(np.abs(h - href)) < 1e-9
+    assert list(got.fit["fit_error_per_output"]) == (
+        ["y[1]", "y[2]"] if outputs == ("y",) else ["y[2]", "y[1]"]
+    )
+
+
+def test_own_fmi3_plant_as_a_third_party_follower(tmp_path):
+    from bipform.fmus.builder import build_plant_fmu
+    from bipform.orchestrator.plants.thirdparty import identify_follower
+
+    A = np.array([[0.9, 0.1], [0.0, 0.8]])
+    B = np.array([[0.0], [0.5]])
+    C = np.array([[1.0, 0.0], [0.0, 1.0]])
+    path = build_plant_fmu(
+        tmp_path / "own3.fmu", A, B, C, np.zeros((2, 1)), np.zeros(2), TS, fmi_version=3
+    )
+    got = identify_follower(_follower(p=2, path=str(path), inputs=("u",), outputs=("y",)), TS)
+    h = markov_parameters(got.A, got.B, got.C, got.D, 40)
+    assert np.max(np.abs(h - markov_parameters(A, B, C, np.zeros((2, 1)), 40))) < 1e-12
+    assert got.n == 2 and got.y_op is None
+
+
+def test_array_count_must_match_the_formation(fmi3):
+    from bipform.orchestrator.plants.thirdparty import ThirdPartyFmuError, check_follower_fmu
+
+    with pytest.raises(ThirdPartyFmuError, match=r"fmu.outputs maps 2 values \(y\[1\], y\[2\]\)"):
+        check_follower_fmu(_follower(p=1, path=str(fmi3), inputs=("u",), outputs=("y",)), TS)
+    with pytest.raises(ThirdPartyFmuError, match=r"has no variable 'u\[3\]'"):
+        check_follower_fmu(_follower(p=2, path=str(fmi3), inputs=("u[3]",), outputs=("y",)), TS)

@@ -26,6 +26,7 @@ import ctypes
 import functools
 import itertools
 import os
+import re
 import shutil
 import tempfile
 import warnings
@@ -54,6 +55,56 @@ class PlantValueError(ParticipantError):
         super().__init__(message, participant=participant, step=step)
         self.variable = variable
         self.value = value
+
+
+def variable_shape(var: Any, by_vr: dict[int, Any]) -> tuple[int, ...]:
+    """An FMI 3 variable's array shape; dimensions given by structural parameters resolved.
+
+    ``by_vr``: the model's variables by value reference. A dimension that cannot be resolved
+    is -1. Scalars (and every FMI 2 variable) have the shape ().
+    """
+    out = []
+    for d in getattr(var, "dimensions", None) or []:
+        if d.start not in (None, ""):
+            out.append(int(d.start))
+            continue
+        ref = by_vr.get(int(d.valueReference)) if d.valueReference is not None else None
+        try:
+            out.append(int(ref.start) if ref is not None and ref.start is not None else -1)
+        except (TypeError, ValueError):
+            out.append(-1)
+    return tuple(out)
+
+
+_ELEMENT = re.compile(r"^(?P<base>.+)\[(?P<idx>\s*\d+\s*(?:,\s*\d+\s*)*)\]$")
+
+
+def resolve_value(
+    md: Any, name: str, by_name: dict[str, Any], by_vr: dict[int, Any]
+) -> tuple[Any, tuple[int, ...], int | None] | None:
+    """(variable, its shape, flat 0-based element or None for the whole variable) of a name.
+
+    ``name`` is a variable's name (FMI 2 scalars such as ``u[1]`` are names too), or, for an
+    FMI 3 array variable ``u``, ``u[i]`` / ``u[i,j]`` (1-based, row-major). None: no such
+    variable or element.
+    """
+    v = by_name.get(name)
+    if v is not None:
+        return v, variable_shape(v, by_vr), None
+    m = _ELEMENT.match(name)
+    if m is None or not md.fmiVersion.startswith("3"):
+        return None
+    v = by_name.get(m.group("base"))
+    if v is None:
+        return None
+    shape = variable_shape(v, by_vr)
+    idx = [int(t) for t in m.group("idx").split(",")]
+    if len(idx) != len(shape) or any(not 1 <= i <= n for i, n in zip(idx, shape)):
+        return None
+    flat = 0
+    for i, n in zip(idx, shape):
+        flat = flat * n + (i - 1)
+    return v, shape, flat
 
 
 def _labels(names: Sequence[str], size: int) -> list[str]:
@@ -178,28 +229,57 @@ class FmuPlant:
                 participant=name,
             )
         by_name = {v.name: v for v in self.md.modelVariables}
+        by_vr = {int(v.valueReference): v for v in self.md.modelVariables}
         self._by_name = by_name
-
-        def vrs(names: Sequence[str], what: str) -> list[int]:
+        # each name: (value reference, values behind it, element or None, labels)
+        resolved: dict[str, list[tuple[int, int, int | None, list[str]]]] = {}
+        for what, names in (("input", inputs), ("output", outputs), ("state", states)):
             out = []
             for nm in names:
-                if nm not in by_name:
+                r = resolve_value(self.md, nm, by_name, by_vr)
+                if r is None:
                     raise ParticipantError(
                         f"{name}: {self.path.name} has no variable {nm!r} ({what})",
                         participant=name,
                     )
-                out.append(by_name[nm].valueReference)
-            return out
-
-        self._vr_u = vrs(inputs, "input")
-        self._vr_y = vrs(outputs, "output")
-        self._vr_x = vrs(states, "state")
-        nu, ny, nx = sizes if sizes is not None else (len(inputs), len(outputs), len(states))
+                v, shape, elem = r
+                size = int(np.prod(shape)) if shape else 1
+                if elem is None and shape and size < 0:
+                    raise ParticipantError(
+                        f"{name}: {self.path.name}: the size of array {nm!r} is not known "
+                        f"(dimensions {list(shape)})",
+                        participant=name,
+                    )
+                labels = (
+                    [nm]
+                    if elem is not None or not shape
+                    else [f"{nm}[{i}]" for i in range(1, size + 1)]
+                )
+                out.append((int(v.valueReference), size, elem, labels))
+            resolved[what] = out
+        #: elements of FMI 3 arrays are mapped: whole arrays are read and written, and the
+        #: mapped values gathered / scattered (such a plant is stepped on its own, not batched)
+        self._gather = any(e is not None for r in resolved.values() for _, _, e, _ in r)
+        self._vr_u = [vr for vr, *_ in resolved["input"]]
+        self._vr_y = [vr for vr, *_ in resolved["output"]]
+        self._vr_x = [vr for vr, *_ in resolved["state"]]
+        self._resolved = resolved
+        if sizes is not None:
+            nu, ny, nx = sizes
+        else:
+            nu, ny, nx = (
+                sum(len(lab) for *_, lab in resolved[w]) for w in ("input", "output", "state")
+            )
         self.nu, self.ny, self.nx = nu, ny, nx
         #: one label per output value, then per state value (non-finite value errors)
-        self._value_labels = [("output", n) for n in _labels(outputs, ny)] + [
-            ("state", n) for n in _labels(states, nx)
-        ]
+        if sizes is not None:
+            self._value_labels = [("output", n) for n in _labels(outputs, ny)] + [
+                ("state", n) for n in _labels(states, nx)
+            ]
+        else:
+            self._value_labels = [
+                (w, lab) for w in ("output", "state") for *_, labs in resolved[w] for lab in labs
+            ]
         self._tmp = ""
         self._slave = None
         self._k = 0
@@ -279,6 +359,9 @@ class FmuPlant:
             self._set = f["fmi2SetReal"]
             self._get = f["fmi2GetReal"]
             self._do = f["fmi2DoStep"]
+        if self._gather:
+            self._prepare_gather(VR)
+            return
         self._u_vr = (VR * len(self._vr_u))(*self._vr_u)
         out_vr = self._vr_y + self._vr_x
         self._o_vr = (VR * len(out_vr))(*out_vr)
@@ -287,6 +370,48 @@ class FmuPlant:
         self._o_buf = np.zeros(self.ny + self.nx)
         self._u_ptr = self._u_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
         self._o_ptr = self._o_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+    def _prepare_gather(self, VR: Any) -> None:
+        """Whole-array buffers and the index of every mapped value in them (FMI 3 elements)."""
+
+        def layout(entries: list[tuple[int, int, int | None, list[str]]]):
+            vrs: list[int] = []
+            at: dict[int, int] = {}
+            total = 0
+            idx: list[int] = []
+            for vr, size, elem, labels in entries:
+                if vr not in at:
+                    at[vr] = total
+                    vrs.append(vr)
+                    total += size
+                if elem is not None:
+                    idx.append(at[vr] + elem)
+                else:
+                    idx.extend(range(at[vr], at[vr] + len(labels)))
+            return vrs, total, np.array(idx, dtype=np.intp)
+
+        u_vrs, nu_all, self._u_idx = layout(self._resolved["input"])
+        o_vrs, no_all, self._o_idx = layout(self._resolved["output"] + self._resolved["state"])
+        self._u_vr = (VR * len(u_vrs))(*u_vrs)
+        self._o_vr = (VR * len(o_vrs))(*o_vrs)
+        self._y_vr = self._o_vr
+        self._u_all = np.zeros(nu_all)
+        self._o_all = np.zeros(no_all)
+        self._u_ptr = self._u_all.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        self._o_ptr = self._o_all.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        self._u_buf = np.zeros(self.nu)
+        self._o_buf = np.zeros(self.ny + self.nx)
+        if len(u_vrs):  # the unmapped elements of an input array keep their values
+            st = self._get(self._c, self._u_vr, len(u_vrs), self._u_ptr, nu_all)
+            if st > 1:
+                self._fail("get inputs", st)
+
+    def _read_gather(self) -> np.ndarray:
+        st = self._get(self._c, self._o_vr, len(self._o_vr), self._o_ptr, self._o_all.size)
+        if st > 1:
+            self._fail("get outputs", st)
+        self._o_buf[:] = self._o_all[self._o_idx]
+        return self._o_buf
 
     def _batch_entry(self) -> _BatchPlant:
         """This plant's FMI calls for the batched stepper (its buffers are set by the batch)."""
@@ -318,6 +443,12 @@ class FmuPlant:
     def set_inputs(self, u: np.ndarray) -> None:
         if not self.nu:
             return
+        if self._gather:
+            self._u_all[self._u_idx] = u
+            st = self._set(self._c, self._u_vr, len(self._u_vr), self._u_ptr, self._u_all.size)
+            if st > 1:
+                self._fail("set inputs", st)
+            return
         self._u_buf[:] = u
         if self.fmi3:
             st = self._set(self._c, self._u_vr, len(self._u_vr), self._u_ptr, self.nu)
@@ -329,7 +460,10 @@ class FmuPlant:
     def get(self) -> tuple[np.ndarray, np.ndarray]:
         """(y, x) now (copies)."""
         n = len(self._o_vr)
-        if self.fmi3:
+        if self._gather:
+            self._read_gather()
+            st = 0
+        elif self.fmi3:
             st = self._get(self._c, self._o_vr, n, self._o_ptr, self.ny + self.nx)
         else:
             st = self._get(self._c, self._o_vr, n, self._o_ptr)
@@ -343,7 +477,10 @@ class FmuPlant:
 
     def get_outputs(self) -> np.ndarray:
         """y now (a copy); cheaper than :meth:`get` when only y changed (feedthrough)."""
-        if self.fmi3:
+        if self._gather:
+            self._read_gather()
+            st = 0
+        elif self.fmi3:
             st = self._get(self._c, self._y_vr, len(self._y_vr), self._o_ptr, self.ny)
         else:
             st = self._get(self._c, self._y_vr, len(self._y_vr), self._o_ptr)
@@ -548,8 +685,10 @@ def _batch_library() -> ctypes.CDLL | None:
 
 def _batchable(p: Plant) -> bool:
     """An FmuPlant whose hot loop is FmuPlant's own (a subclass overriding it keeps its calls)."""
-    return isinstance(p, FmuPlant) and all(
-        getattr(type(p), m) is getattr(FmuPlant, m) for m in _HOT_LOOP
+    return (
+        isinstance(p, FmuPlant)
+        and not p._gather
+        and all(getattr(type(p), m) is getattr(FmuPlant, m) for m in _HOT_LOOP)
     )
 
 

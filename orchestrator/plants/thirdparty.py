@@ -251,8 +251,12 @@ class FmuInspection:
             lines.append(
                 ("  " + "  ".join(f"{r[c]:<{widths[c]}}" for c in range(4)) + "  " + r[4]).rstrip()
             )
-        ins = [v.name for v in self.by_causality("input") if v.is_real and v.is_scalar]
-        outs = [v.name for v in self.by_causality("output") if v.is_real and v.is_scalar]
+
+        def shown(v: VariableInfo) -> str:  # arrays map whole or by element (u[1])
+            return v.name + (f"[{'x'.join(map(str, v.shape))}]" if v.shape else "")
+
+        ins = [shown(v) for v in self.by_causality("input") if v.is_real]
+        outs = [shown(v) for v in self.by_causality("output") if v.is_real]
         if self.usable:
             lines.append(
                 f"follower     usable: yes -- real inputs (u): {', '.join(ins)}; "
@@ -340,7 +344,8 @@ def inspect_fmu(path: str | Path, *, load: bool = True) -> FmuInspection:
     load_error = ""
     if binary_here and load:
         loads, load_error = _try_load(path, member, fmi3)
-    variables = tuple(_variable_info(v) for v in md.modelVariables)
+    by_vr = {int(v.valueReference): v for v in md.modelVariables}
+    variables = tuple(_variable_info(v, by_vr) for v in md.modelVariables)
     de = md.defaultExperiment
     default_step = float(de.stepSize) if de is not None and de.stepSize not in (None, "") else None
     fixed = getattr(cs, "fixedInternalStepSize", None) if cs is not None else None
@@ -377,8 +382,10 @@ def inspect_fmu(path: str | Path, *, load: bool = True) -> FmuInspection:
     return dataclasses.replace(ins, reasons=tuple(_general_problems(ins)))
 
 
-def _variable_info(v: Any) -> VariableInfo:
-    shape = tuple(int(d.start) if d.start is not None else -1 for d in (v.dimensions or []))
+def _variable_info(v: Any, by_vr: dict[int, Any]) -> VariableInfo:
+    from .fmu import variable_shape
+
+    shape = variable_shape(v, by_vr)  # dimensions by structural parameters resolved
     return VariableInfo(
         name=v.name,
         causality=str(v.causality or "local"),
@@ -430,12 +437,6 @@ def _general_problems(ins: FmuInspection) -> list[str]:
             out.append(
                 f"{name} has no real-valued {causality} variable ({role} needs at least one)"
             )
-        elif not any(v.is_scalar for v in real):
-            arrays = ", ".join(f"{v.name}[{'x'.join(map(str, v.shape))}]" for v in real)
-            out.append(
-                f"{name} has only array {causality} variables ({arrays}): the fmu mapping "
-                f"names scalar variables, one per {role} component"
-            )
     return out
 
 
@@ -471,6 +472,8 @@ class PlantInspection:
 
     inspections: tuple[tuple[str, FmuInspection], ...]
     input_vars: tuple[VariableInfo, ...]
+    input_labels: tuple[str, ...] = ()
+    output_labels: tuple[str, ...] = ()
 
     @property
     def can_get_set_state(self) -> bool:
@@ -535,16 +538,70 @@ def check_follower_plant(follower: Follower, Ts: float | None = None) -> PlantIn
     if problems:
         raise ThirdPartyFmuError(f"{label} cannot be used: " + "; ".join(problems))
     by_comp = dict(found)
-    input_vars = []
-    if ref.system is None:
-        names = [("", v) for v in ref.inputs]
-    else:
-        names = [(p.component, p.variable) for p in ref.system.inputs]
-    for comp, nm in names:
-        v = by_comp[comp].variable(nm)
-        assert v is not None  # checked above
-        input_vars.append(v)
-    return PlantInspection(inspections=tuple(found), input_vars=tuple(input_vars))
+
+    def values(names: Sequence[str], ports: Sequence[Any] | None):
+        pairs = (
+            [("", v) for v in names]
+            if ports is None
+            else [(p.component, p.variable) for p in ports]
+        )
+        out_vars: list[VariableInfo] = []
+        labels: list[str] = []
+        for (comp, nm), shown in zip(pairs, names, strict=True):
+            v, labs = _resolve(by_comp[comp], nm)
+            assert v is not None  # checked above
+            out_vars += [v] * len(labs)
+            labels += [shown + lab[len(nm) :] for lab in labs]
+        return out_vars, labels
+
+    sysm = ref.system
+    input_vars, in_labels = values(ref.inputs, None if sysm is None else sysm.inputs)
+    _, out_labels = values(ref.outputs, None if sysm is None else sysm.outputs)
+    p = int(np.asarray(follower.delta).size)
+    count = []
+    if len(out_labels) != p:
+        count.append(
+            f"fmu.outputs maps {len(out_labels)} values ({', '.join(out_labels)}), the "
+            f"formation has p = {p} outputs"
+        )
+    if ref.u_op is not None and len(ref.u_op) != len(in_labels):
+        count.append(
+            f"fmu.u_op has {len(ref.u_op)} values, fmu.inputs maps {len(in_labels)} "
+            f"({', '.join(in_labels)})"
+        )
+    if count:
+        raise ThirdPartyFmuError(f"{label} cannot be used: " + "; ".join(count))
+    return PlantInspection(
+        inspections=tuple(found),
+        input_vars=tuple(input_vars),
+        input_labels=tuple(in_labels),
+        output_labels=tuple(out_labels),
+    )
+
+
+def _resolve(ins: FmuInspection, name: str) -> tuple[VariableInfo | None, list[str]]:
+    """The variable behind a mapped name and one label per value it carries.
+
+    ``name``: a variable (an FMI 3 array: all its values, ``name[1]``, ``name[2]``, ...), or
+    an element ``u[i]`` / ``u[i,j]`` (1-based) of an FMI 3 array variable ``u``.
+    """
+    v = ins.variable(name)
+    if v is not None:
+        if v.is_scalar:
+            return v, [name]
+        size = int(np.prod(v.shape))
+        return v, [f"{name}[{i}]" for i in range(1, max(size, 0) + 1)]
+    if not ins.fmi_version.startswith("3") or not name.endswith("]") or "[" not in name:
+        return None, []
+    base, _, idx = name[:-1].rpartition("[")
+    v = ins.variable(base)
+    try:
+        ix = [int(t) for t in idx.split(",")]
+    except ValueError:
+        return None, []
+    if v is None or len(ix) != len(v.shape) or any(not 1 <= i <= n for i, n in zip(ix, v.shape)):
+        return None, []
+    return v, [name]
 
 
 def _mapping_problems(
@@ -569,7 +626,7 @@ def _mapping_problems(
                     problems.append(f"fmu.{key}: {nm!r} is mapped twice")
                     continue
                 seen.add(nm)
-                v = ins.variable(nm)
+                v, _ = _resolve(ins, nm)
                 if v is None:
                     problems.append(
                         f"fmu.{key}: {fname} has no variable {nm!r} "
@@ -587,10 +644,10 @@ def _mapping_problems(
                         f"fmu.{key}: variable {nm!r} of {fname} is {v.type}, expected "
                         f"Real (FMI 3: Float64): bipform exchanges u and y as real values"
                     )
-                elif not v.is_scalar:
+                elif v.name == nm and not v.is_scalar and any(d < 0 for d in v.shape):
                     problems.append(
-                        f"fmu.{key}: variable {nm!r} of {fname} is an array "
-                        f"{list(v.shape)}; map scalar variables"
+                        f"fmu.{key}: array {nm!r} of {fname} has dimensions {list(v.shape)} "
+                        "that cannot be resolved (a structural parameter without a start value)"
                     )
                 if key != "inputs" and key != "parameters" and v.variability == "constant":
                     problems.append(
@@ -669,7 +726,7 @@ class _Rig:
         self.Ts = Ts
         self.use_state = use_state
         assert follower.fmu is not None
-        self.p = len(follower.fmu.outputs)
+        self.p = int(np.asarray(follower.delta).size)
         self.plant: FmuPlant | SystemPlant | None = None
         self.state: Any = None
         self.note = ""
@@ -775,7 +832,9 @@ def _validation_input(K: int, u_op: np.ndarray, amp: np.ndarray, seed: int) -> n
     return u_op[None, :] + np.repeat(levels, hold, axis=0)[:K] * amp[None, :]
 
 
-def _run_all(rig: _Rig, K: int, u_op: np.ndarray, a: np.ndarray, U_val: np.ndarray):
+def _run_all(
+    rig: _Rig, K: int, u_op: np.ndarray, a: np.ndarray, U_val: np.ndarray, names: Sequence[str]
+):
     m = len(u_op)
     base_U = np.repeat(u_op[None, :], K, axis=0)
     base = rig.run(base_U, "free run at u_op")
@@ -785,9 +844,7 @@ def _run_all(rig: _Rig, K: int, u_op: np.ndarray, a: np.ndarray, U_val: np.ndarr
         for s in (1.0, -1.0):
             U = base_U.copy()
             U[0, j] += s * a[j]
-            pair.append(
-                rig.run(U, f"pulse {'+' if s > 0 else '-'}{a[j]:g} on {rig.f.fmu.inputs[j]}")
-            )
+            pair.append(rig.run(U, f"pulse {'+' if s > 0 else '-'}{a[j]:g} on {names[j]}"))
         pulses.append(pair)
     Y_val = rig.run(U_val, "validation")
     return base, pulses, Y_val
@@ -843,7 +900,8 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
             "model's state has no physical meaning; drop fmu.states and use law (50), or give "
             'the model (model = "given")'
         )
-    m, p, K = len(ref.inputs), len(ref.outputs), int(ref.identify_steps)
+    m, p, K = len(ins.input_labels), len(ins.output_labels), int(ref.identify_steps)
+    in_names, out_names = ins.input_labels, ins.output_labels
     if K < 8:
         raise IdentificationError(f"{label}: fmu.identify_steps = {K} is too short (>= 8)")
     u_op = np.zeros(m) if ref.u_op is None else np.asarray(ref.u_op, dtype=float)
@@ -861,7 +919,7 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
     )
     rig = _Rig(follower, Ts, use_state)
     try:
-        base, pulses, Y_val = _run_all(rig, K, u_op, a, U_val)
+        base, pulses, Y_val = _run_all(rig, K, u_op, a, U_val, in_names)
         if rig.use_state:
             again = rig.run(np.repeat(u_op[None, :], K, axis=0), "free run at u_op (repeat)")
             tol = 1e-12 * max(1.0, float(np.max(np.abs(base))))
@@ -874,7 +932,7 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
                     "a fresh instance per experiment (restoring the saved FMU state did "
                     "not reproduce the free run)"
                 )
-                base, pulses, Y_val = _run_all(rig, K, u_op, a, U_val)
+                base, pulses, Y_val = _run_all(rig, K, u_op, a, U_val, in_names)
     finally:
         rig.close()
     restart = rig.note or restart
@@ -884,16 +942,16 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
     for j, (yp, ym) in enumerate(pulses):
         markov[:, :, j] = (yp - ym) / (2.0 * a[j])
         peak = np.maximum(peak, np.max(np.abs(np.concatenate([yp, ym])), axis=0))
-    for i, out in enumerate(ref.outputs):
+    for i, out in enumerate(out_names):
         resp = float(np.max(np.abs(markov[:, i, :])))
         floor = 1e3 * EPS * max(float(peak[i]), 1e-300) / float(np.min(a))
         if resp <= floor:
             raise IdentificationError(
-                f"{label}: output {out!r} does not depend on the inputs {list(ref.inputs)}: all "
+                f"{label}: output {out!r} does not depend on the inputs {list(in_names)}: all "
                 f"{K} Markov parameters (pulse responses) are ~0 (max {resp:.2g}); it is not "
                 f"controllable at Ts = {Ts:g} s -- map an output that responds to u"
             )
-    dead_inputs = [ref.inputs[j] for j in range(m) if float(np.max(np.abs(markov[:, :, j]))) == 0.0]
+    dead_inputs = [in_names[j] for j in range(m) if float(np.max(np.abs(markov[:, :, j]))) == 0.0]
     try:
         A, B, C, D, info = identify_from_pulses(markov, order=ref.order)
     except IdentificationError as exc:
@@ -943,7 +1001,7 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         validation_amplitude=[float(v) for v in v_amp],
         validation_seed=int(seed),
         fit_error=fit,
-        fit_error_per_output={o: float(e) for o, e in zip(ref.outputs, errs, strict=True)},
+        fit_error_per_output={o: float(e) for o, e in zip(out_names, errs, strict=True)},
         x0_estimated=bool(np.any(x0 != 0)),
         inputs_without_effect=dead_inputs,
         restart=restart,
@@ -957,7 +1015,7 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
             f"{label}: the identified model (order {info.order}, {info.order_rule}; next "
             f"Hankel singular value {tail} of the first) fits the validation run with a "
             f"normalised RMS error of {fit:.3g} (worst output "
-            f"{ref.outputs[int(np.argmax(errs))]!r}) > fmu.max_fit_error = {ref.max_fit_error:g}. "
+            f"{out_names[int(np.argmax(errs))]!r}) > fmu.max_fit_error = {ref.max_fit_error:g}. "
             f"Found: operating point u_op = {_fmt(u_op)}, y_op = {_fmt(y_op)} "
             f"({'given' if ref.y_op is not None else 'identified'}); the free run at u_op "
             f"starts at {_fmt(base[0])} and drifts by {drift:.3g} (model residual "
@@ -1000,7 +1058,8 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         raise ThirdPartyFmuError(f"follower {follower.name}: has no fmu mapping to check")
     label = _fmu_label(follower)
     ins = check_follower_plant(follower, Ts)
-    m, p, K = len(ref.inputs), len(ref.outputs), int(ref.identify_steps)
+    m, p, K = len(ins.input_labels), len(ins.output_labels), int(ref.identify_steps)
+    in_names, out_names = ins.input_labels, ins.output_labels
     if follower.m != m or follower.p != p:
         raise IdentificationError(
             f"{label}: the given model has m = {follower.m} inputs and p = {follower.p} outputs, "
@@ -1037,14 +1096,14 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         validation_amplitude=[float(v) for v in v_amp],
         validation_seed=int(seed),
         fit_error=fit,
-        fit_error_per_output={o: float(e) for o, e in zip(ref.outputs, errs, strict=True)},
+        fit_error_per_output={o: float(e) for o, e in zip(out_names, errs, strict=True)},
         experiments=1,
         elapsed_s=time.perf_counter() - t0,
     )
     if not math.isfinite(fit) or fit > ref.max_fit_error:
         raise IdentificationError(
             f"{label}: the given model does not match the FMU: normalised RMS error {fit:.3g} on "
-            f"the validation run (worst output {ref.outputs[int(np.argmax(errs))]!r}) > "
+            f"the validation run (worst output {out_names[int(np.argmax(errs))]!r}) > "
             f"fmu.max_fit_error = {ref.max_fit_error:g}; fix A, B, C, D, x0 or use "
             'model = "identify"'
         )
