@@ -1059,7 +1059,7 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
     label = _fmu_label(follower)
     ins = check_follower_plant(follower, Ts)
     m, p, K = len(ins.input_labels), len(ins.output_labels), int(ref.identify_steps)
-    in_names, out_names = ins.input_labels, ins.output_labels
+    out_names = ins.output_labels
     if follower.m != m or follower.p != p:
         raise IdentificationError(
             f"{label}: the given model has m = {follower.m} inputs and p = {follower.p} outputs, "
