@@ -191,6 +191,11 @@ def third_party_plant(
         # a plant system is stepped here, component by component (not on a plant host)
         return SystemPlant(ref.system, f.name, Ts=Ts, start_values=dict(ref.parameters))
     path = Path(ref.path)
+    from .plants.thirdparty import _fmu_plant_class
+
+    cls = _fmu_plant_class(path)
+    if cls is not FmuPlant:  # a Model Exchange FMU is integrated here (fmpy's CVode)
+        factory = cls
     return (factory or FmuPlant)(
         path,
         f.name,

@@ -368,3 +368,94 @@ def test_array_count_must_match_the_formation(fmi3):
         check_follower_fmu(_follower(p=1, path=str(fmi3), inputs=("u",), outputs=("y",)), TS)
     with pytest.raises(ThirdPartyFmuError, match=r"has no variable 'u\[3\]'"):
         check_follower_fmu(_follower(p=2, path=str(fmi3), inputs=("u[3]",), outputs=("y",)), TS)
+
+
+# ---------------------------------------------------------------------------- (5) Model Exchange
+
+
+@pytest.fixture(scope="module")
+def me_fmu(tmp_path_factory):
+    pytest.importorskip("pythonfmu3")
+    from pythonfmu3 import FmuBuilder
+
+    root = tmp_path_factory.mktemp("me")
+    return Path(FmuBuilder.build_FMU(THIRDPARTY / "osc_me.py", dest=root))
+
+
+def _osc_zoh(k=1.5, c=0.9, m=1.0, Ts=TS):
+    """The exact ZOH model of osc_me (the analytic solution with the input held over Ts)."""
+    from scipy.linalg import expm
+
+    M = np.zeros((3, 3))
+    M[:2, :2] = [[0.0, 1.0], [-k / m, -c / m]]
+    M[1, 2] = 1.0 / m
+    E = expm(M * Ts)
+    a, b = E[:2, :2], E[:2, 2:]
+    return np.kron(a, np.eye(2)), np.kron(b, np.eye(2)), np.kron([[1.0, 0.0]], np.eye(2))
+
+
+def test_model_exchange_fmu_integrated_matches_the_analytic_solution(me_fmu):
+    from bipform.orchestrator.plants.me import ME_RTOL, MePlant
+
+    A, B, C = _osc_zoh()
+    p = MePlant(me_fmu, "me", inputs=["F1", "F2"], outputs=["p1", "p2"], Ts=TS)
+    p.setup()
+    try:
+        assert p.integrator["relative_tolerance"] == ME_RTOL
+        rng = np.random.default_rng(3)
+        x = np.zeros(4)
+        worst = 0.0
+        for k in range(60):
+            u = rng.uniform(-1, 1, size=2)
+            y, _ = p.get()
+            worst = max(worst, float(np.max(np.abs(y - C @ x))))
+            p.set_inputs(u)
+            p.do_step(k)
+            x = A @ x + B @ u
+        assert worst < 1e-7, worst  # CVode at rtol 1e-10 against the matrix exponential
+        assert worst > 0.0  # an integrator, not the exact formula
+    finally:
+        p.terminate()
+
+
+def test_model_exchange_follower_identified_and_solver_recorded(me_fmu):
+    from bipform.orchestrator.plants.me import ME_RTOL
+    from bipform.orchestrator.plants.thirdparty import identify_follower, inspect_fmu
+
+    assert inspect_fmu(me_fmu).usable
+    got = identify_follower(
+        _follower(p=2, path=str(me_fmu), inputs=("F1", "F2"), outputs=("p1", "p2")), TS
+    )
+    A, B, C = _osc_zoh()
+    assert got.n == 4 and got.fit["order_rule"] == "sigma_k > 0.001 * sigma_1"
+    h = markov_parameters(got.A, got.B, got.C, got.D, 40)
+    href = markov_parameters(A, B, C, np.zeros((2, 2)), 40)
+    # the CVode integration (rtol 1e-10) against the matrix exponential, seen through 1e-3 pulses
+    assert np.max(np.abs(h - href)) < 1e-3 * np.max(np.abs(href))
+    assert got.fit["fit_error"] < 1e-3
+    assert "CVode" in got.fit["integrator"]["solver"]
+    assert got.fit["integrator"]["relative_tolerance"] == ME_RTOL
+
+
+def test_scheduled_execution_only_is_reported_as_such(fmi3, tmp_path):
+    import zipfile
+
+    from bipform.orchestrator.plants.thirdparty import inspect_fmu
+
+    out = tmp_path / "se.fmu"
+    with zipfile.ZipFile(fmi3) as zin, zipfile.ZipFile(out, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                xml = data.decode()
+                start = xml.index("<CoSimulation")
+                end = xml.index("/>", start) + 2
+                xml = xml[:start] + '<ScheduledExecution modelIdentifier="lag3"/>' + xml[end:]
+                data = xml.encode()
+            zout.writestr(item, data)
+    ins = inspect_fmu(out)
+    assert ins.scheduled_execution and ins.binary_here
+    text = ins.report()
+    assert "Scheduled Execution" in text and "NO binary" not in text
+    assert "no FMI interface" not in text
+    assert any("Scheduled Execution only" in r for r in ins.reasons)

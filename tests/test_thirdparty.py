@@ -264,7 +264,9 @@ def test_given_model_checked_against_fmu(tp):
 
 
 @pytest.mark.fmu
-def test_model_exchange_only_fmu_is_refused(tp, tmp_path):
+def test_model_exchange_fmu_without_its_functions_is_refused(tp, tmp_path):
+    """A Model Exchange FMU is integrated by fmpy's CVode; one whose binary lacks the ME
+    functions (this CS binary relabelled ME) is refused with what is missing."""
     from bipform.orchestrator.plants.thirdparty import check_follower_fmu, inspect_main
 
     def to_me(xml: str) -> str:
@@ -275,8 +277,8 @@ def test_model_exchange_only_fmu_is_refused(tp, tmp_path):
     me = _rezip(tp["msd2d"], tmp_path / "msd2d_me.fmu", md=to_me)
     with pytest.raises(
         BipformError,
-        match=r"follower tp: FMU msd2d_me\.fmu cannot be used: "
-        r"msd2d_me\.fmu is Model Exchange only",
+        match=r"follower tp: FMU msd2d_me\.fmu cannot be used: the x86_64-linux binary of "
+        r"msd2d_me\.fmu does not load here: msd2d\.so exports no fmi2GetDerivatives",
     ):
         check_follower_fmu(_follower(me))
     assert inspect_main([str(me)]) == 1

@@ -195,6 +195,9 @@ class FmuPlant:
     has_feedthrough : whether y depends on u (then ``get_outputs`` after ``set_inputs``).
     """
 
+    #: the FMI interface this class steps ("model_exchange": :class:`~.me.MePlant`)
+    INTERFACE = "co_simulation"
+
     def __init__(
         self,
         path: str | Path,
@@ -223,10 +226,15 @@ class FmuPlant:
                 f"{name}: cannot read FMU {self.path}: {exc}", participant=name
             ) from None
         self.fmi3 = self.md.fmiVersion.startswith("3")
-        if self.md.coSimulation is None:
+        if self.INTERFACE == "co_simulation" and self.md.coSimulation is None:
             raise ParticipantError(
-                f"{name}: {self.path.name} has no Co-Simulation interface (Model Exchange only)",
+                f"{name}: {self.path.name} has no Co-Simulation interface"
+                + (" (Model Exchange only: MePlant)" if self.md.modelExchange else ""),
                 participant=name,
+            )
+        if self.INTERFACE == "model_exchange" and self.md.modelExchange is None:
+            raise ParticipantError(
+                f"{name}: {self.path.name} has no Model Exchange interface", participant=name
             )
         by_name = {v.name: v for v in self.md.modelVariables}
         by_vr = {int(v.valueReference): v for v in self.md.modelVariables}

@@ -272,6 +272,7 @@ class SystemPlant:
         has_feedthrough: bool = True,
     ) -> None:
         from .fmu import FmuPlant
+        from .thirdparty import _fmu_plant_class
 
         self.system = system
         self.name = name
@@ -308,7 +309,7 @@ class SystemPlant:
             comp = system.component(cname)
             sv = dict(comp.parameters)
             sv.update(extra.get(cname, {}))
-            self.plants[cname] = FmuPlant(
+            self.plants[cname] = _fmu_plant_class(comp.path)(
                 comp.path,
                 f"{name}.{cname}",
                 inputs=ins[cname],

@@ -151,6 +151,7 @@ class FmuInspection:
     needs_execution_tool: bool
     variables: tuple[VariableInfo, ...]
     reasons: tuple[str, ...] = field(default=())
+    scheduled_execution: bool = False
 
     @property
     def usable(self) -> bool:
@@ -186,7 +187,11 @@ class FmuInspection:
         if self.co_simulation:
             kinds.append(f"Co-Simulation (modelIdentifier {self.model_identifier})")
         if self.model_exchange:
-            kinds.append("Model Exchange")
+            kinds.append(
+                "Model Exchange" + ("" if self.co_simulation else " (integrated by fmpy's CVode)")
+            )
+        if self.scheduled_execution:
+            kinds.append("Scheduled Execution")
         lines = [
             f"FMU          {self.path}",
             f"model        {self.model_name}  (FMI {self.fmi_version}"
@@ -196,7 +201,8 @@ class FmuInspection:
             lines.append(f"description  {self.description}")
         lines.append(
             f"kind         {' + '.join(kinds) if kinds else 'none declared'}"
-            f"   [CS: {yn(self.co_simulation)}, ME: {yn(self.model_exchange)}]"
+            f"   [CS: {yn(self.co_simulation)}, ME: {yn(self.model_exchange)}"
+            + (", SE: yes]" if self.scheduled_execution else "]")
         )
         here = "binary present" if self.binary_here else "NO binary"
         if self.binary_here:
@@ -274,8 +280,8 @@ def _binary_dir(fmi_version: str) -> str:
     return fmpy.platform_tuple if fmi_version.startswith("3") else fmpy.platform
 
 
-def _try_load(path: Path, member: str, fmi3: bool) -> tuple[bool, str]:
-    """Extract one binary and dlopen it; (loads, error)."""
+def _try_load(path: Path, member: str, fmi3: bool, kind: str = "cs") -> tuple[bool, str]:
+    """Extract one binary and dlopen it; (loads, error). ``kind``: cs, me or se."""
     import _ctypes
 
     tmp = tempfile.mkdtemp(prefix="bipform-inspect-")
@@ -287,14 +293,16 @@ def _try_load(path: Path, member: str, fmi3: bool) -> tuple[bool, str]:
             lib = ctypes.CDLL(str(target))
         except OSError as exc:
             return False, str(exc).replace(str(target), Path(member).name)
+        symbol = {
+            "cs": "fmi3DoStep" if fmi3 else "fmi2DoStep",
+            "me": "fmi3GetContinuousStateDerivatives" if fmi3 else "fmi2GetDerivatives",
+            "se": "fmi3ActivateModelPartition",
+        }[kind]
         try:
-            getattr(lib, "fmi3DoStep" if fmi3 else "fmi2DoStep")
+            getattr(lib, symbol)
             ok, err = True, ""
         except AttributeError:
-            ok, err = (
-                False,
-                f"{Path(member).name} exports no {'fmi3DoStep' if fmi3 else 'fmi2DoStep'}",
-            )
+            ok, err = False, f"{Path(member).name} exports no {symbol}"
         try:
             _ctypes.dlclose(lib._handle)
         except OSError:  # pragma: no cover - a pinned library stays loaded, harmless
@@ -326,9 +334,10 @@ def inspect_fmu(path: str | Path, *, load: bool = True) -> FmuInspection:
     fmi3 = md.fmiVersion.startswith("3")
     cs = md.coSimulation
     me = md.modelExchange
-    ident = (
-        cs.modelIdentifier if cs is not None else (me.modelIdentifier if me is not None else None)
-    )
+    se = getattr(md, "scheduledExecution", None)
+    iface = cs or me or se
+    ident = iface.modelIdentifier if iface is not None else None
+    kind = "cs" if cs is not None else ("me" if me is not None else "se")
     plats = sorted(
         {
             n.split("/")[1]
@@ -343,7 +352,7 @@ def inspect_fmu(path: str | Path, *, load: bool = True) -> FmuInspection:
     loads: bool | None = None
     load_error = ""
     if binary_here and load:
-        loads, load_error = _try_load(path, member, fmi3)
+        loads, load_error = _try_load(path, member, fmi3, kind)
     by_vr = {int(v.valueReference): v for v in md.modelVariables}
     variables = tuple(_variable_info(v, by_vr) for v in md.modelVariables)
     de = md.defaultExperiment
@@ -370,14 +379,11 @@ def inspect_fmu(path: str | Path, *, load: bool = True) -> FmuInspection:
         else None,
         fixed_step=float(fixed) if fixed not in (None, "") else None,
         default_step=default_step,
-        can_get_set_state=bool((cs or me).canGetAndSetFMUstate)
-        if (cs or me) is not None
-        else False,
-        can_serialize_state=bool((cs or me).canSerializeFMUstate)
-        if (cs or me) is not None
-        else False,
-        needs_execution_tool=bool(getattr(cs or me, "needsExecutionTool", False)),
+        can_get_set_state=bool(getattr(iface, "canGetAndSetFMUstate", False)),
+        can_serialize_state=bool(getattr(iface, "canSerializeFMUstate", False)),
+        needs_execution_tool=bool(getattr(iface, "needsExecutionTool", False)),
         variables=variables,
+        scheduled_execution=se is not None,
     )
     return dataclasses.replace(ins, reasons=tuple(_general_problems(ins)))
 
@@ -412,13 +418,18 @@ def _general_problems(ins: FmuInspection) -> list[str]:
     """Why this FMU cannot be a follower at all (independent of a mapping)."""
     name = Path(ins.path).name
     out = []
-    if not ins.co_simulation:
-        kind = "Model Exchange only" if ins.model_exchange else "no FMI interface declared"
-        out.append(
-            f"{name} is {kind} (no <CoSimulation>): bipform advances followers with "
-            "doStep; export the model as a Co-Simulation FMU"
+    steppable = ins.co_simulation or ins.model_exchange
+    if not steppable:
+        kind = (
+            "Scheduled Execution only (no <CoSimulation> or <ModelExchange>)"
+            if ins.scheduled_execution
+            else "of no FMI interface (no <CoSimulation>, <ModelExchange> or <ScheduledExecution>)"
         )
-    if ins.co_simulation and not ins.binary_here:
+        out.append(
+            f"{name} is {kind}: bipform advances a follower with doStep (Co-Simulation) or "
+            "integrates it (Model Exchange); export the model as one of those"
+        )
+    if steppable and not ins.binary_here:
         has = ", ".join(ins.platforms) if ins.platforms else "no binaries at all"
         hint = (
             f"; it has C sources: build the binary with `fmpy compile {name}`"
@@ -615,8 +626,8 @@ def _mapping_problems(
     """Every problem of mapping these variables of one FMU (interface problems included)."""
     fname = Path(ins.path).name
     problems = list(_general_problems(ins))
-    if ins.co_simulation:
-        problems = [p for p in problems if "real-valued" not in p and "only array" not in p]
+    if ins.co_simulation or ins.model_exchange:
+        problems = [p for p in problems if "real-valued" not in p]
 
         def check(names: Sequence[str], key: str, causalities: tuple[str, ...]) -> None:
             seen = set()
@@ -686,7 +697,6 @@ def follower_plant(follower: Follower, Ts: float, *, states: bool = True) -> Fmu
 
     ``states``: also read the mapped states (law (16)); not set up yet.
     """
-    from .fmu import FmuPlant
     from .system import PlantSystem, SystemPlant
 
     ref = follower.fmu
@@ -702,7 +712,7 @@ def follower_plant(follower: Follower, Ts: float, *, states: bool = True) -> Fmu
                 outputs=sysm.outputs,
             )
         return SystemPlant(sysm, follower.name, Ts=Ts, start_values=dict(ref.parameters))
-    return FmuPlant(
+    return _fmu_plant_class(ref.path)(
         ref.path,
         follower.name,
         inputs=list(ref.inputs),
@@ -712,6 +722,20 @@ def follower_plant(follower: Follower, Ts: float, *, states: bool = True) -> Fmu
         start_values=dict(ref.parameters),
         has_feedthrough=True,
     )
+
+
+def _fmu_plant_class(path: str | Path) -> type[FmuPlant]:
+    """FmuPlant for a Co-Simulation FMU, MePlant (fmpy's CVode) for a Model Exchange-only one."""
+    import fmpy
+
+    from .fmu import FmuPlant
+    from .me import MePlant
+
+    try:
+        md = fmpy.read_model_description(str(path), validate=False)
+    except Exception:  # noqa: BLE001 - FmuPlant reports an unreadable FMU by name
+        return FmuPlant
+    return MePlant if md.coSimulation is None and md.modelExchange is not None else FmuPlant
 
 
 class _Rig:
@@ -863,6 +887,11 @@ def _report_base(follower: Follower, Ts: float, ins: PlantInspection) -> dict[st
         }
     else:
         out.update(fmu=str(ref.path), fmu_file=Path(ref.path).name, sha256=fmu_sha256(ref.path))
+    if any(i.model_exchange and not i.co_simulation for _, i in ins.inspections):
+        from .me import ME_RTOL, ME_SOLVER
+
+        # Model Exchange FMUs: integrated over each Ts by fmpy's solver (said in the log)
+        out["integrator"] = {"solver": ME_SOLVER, "relative_tolerance": ME_RTOL, "max_step": Ts}
     return {
         **out,
         "generation_tool": ins.generation_tool,
@@ -953,7 +982,7 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
             )
     dead_inputs = [in_names[j] for j in range(m) if float(np.max(np.abs(markov[:, :, j]))) == 0.0]
     try:
-        A, B, C, D, info = identify_from_pulses(markov, order=ref.order)
+        A, B, C, D, info = identify_from_pulses(markov, order=ref.order, **_order_rtol(ins))
     except IdentificationError as exc:
         raise IdentificationError(f"{label}: {exc}") from None
     except np.linalg.LinAlgError as exc:
@@ -1040,6 +1069,15 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         fit=report,
         **ops,
     )
+
+
+def _order_rtol(ins: PlantInspection) -> dict[str, float]:
+    """The automatic-order threshold: a Model Exchange FMU's pulses carry integration noise."""
+    if any(i.model_exchange and not i.co_simulation for _, i in ins.inspections):
+        from .me import ME_ORDER_RTOL
+
+        return {"rtol": ME_ORDER_RTOL}
+    return {}
 
 
 def _fmt(v: Any) -> str:
