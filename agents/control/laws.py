@@ -114,24 +114,34 @@ class AgentConfig:
                 a = a.reshape(len(v), -1) if a.size else a.reshape(len(v), 0)
             return a
 
+        def empty_fix(a: np.ndarray | None, rows: int, cols: int) -> np.ndarray | None:
+            # an empty matrix travels as [] and loses its other dimension (a static plant,
+            # n = 0: B (0, m), C (p, 0), gamma Gamma (0, p)); restore it from the others
+            return np.zeros((rows, cols)) if a is not None and a.size == 0 else a
+
+        K1 = _req(mat("K1"))
+        delta = _req(mat("delta", 1))
+        A = mat("A")
+        n = 0 if A is None else int(A.shape[0])
+        m, p = int(K1.shape[0]), int(delta.shape[0])
         return cls(
             i=int(obj["i"]),
             name=str(obj["name"]),
             law=obj["law"],
-            K1=_req(mat("K1")),
+            K1=empty_fix(K1, m, n) if A is not None else K1,
             K2=_req(mat("K2")),
             K3=_req(mat("K3")),
-            delta=_req(mat("delta", 1)),
+            delta=delta,
             S=_req(mat("S")),
             FH=_req(mat("FH")),
             mu=float(obj["mu"]),
             in_links=tuple((int(j), float(w)) for j, w in obj["in_links"]),
             eta0=_req(mat("eta0", 1)),
-            A=mat("A"),
-            B=mat("B"),
-            C=mat("C"),
+            A=A,
+            B=empty_fix(mat("B"), n, m),
+            C=empty_fix(mat("C"), p, n),
             D=mat("D"),
-            gGamma=mat("gGamma"),
+            gGamma=empty_fix(mat("gGamma"), n, p),
             xhat0=mat("xhat0", 1),
             link_policy=_link_policy(obj.get("link_policy")),
             u_op=mat("u_op", 1),

@@ -323,6 +323,7 @@ class ZenohTransport:
         self._ctl_seq = 0
         self._sizes: list[tuple[int, int, int]] = []
         self._meas_sizes: list[int] = []
+        self._has_xhat: list[bool] = []
         # the step path (see _exchange): encoders of r / MEAS, checkers of U, and the U
         # messages of the step being collected, gathered by the subscriber callbacks
         self._enc_r: FloatEncoder | None = None
@@ -391,6 +392,8 @@ class ZenohTransport:
             int(c.K1.shape[1]) if c.law == "state" else (0 if c.C is None else int(c.C.shape[0]))
             for c in self._configs
         ]
+        # law (50) agents report xhat even when it is empty (a static plant, n = 0)
+        self._has_xhat = [c.xhat0 is not None for c in self._configs]
         self._secret = setup.secret or secrets.token_bytes(32)
         self.signer = Signer(self._secret, setup.run_id)
         self.verifier = Verifier(self._secret, setup.run_id, role="orchestrator")
@@ -1321,7 +1324,9 @@ class ZenohTransport:
         vals = got[1]
         m, h, n = self._sizes[slot]
         replies[slot] = AgentReply(
-            vals[:m].copy(), vals[m : m + h].copy(), vals[m + h :].copy() if n else None
+            vals[:m].copy(),
+            vals[m : m + h].copy(),
+            vals[m + h :].copy() if n or self._has_xhat[slot] else None,
         )
         return 1
 
