@@ -9,6 +9,7 @@ model is derived independently from the FMU's documented equations (Euler is exa
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -459,3 +460,141 @@ def test_scheduled_execution_only_is_reported_as_such(fmi3, tmp_path):
     assert "Scheduled Execution" in text and "NO binary" not in text
     assert "no FMI interface" not in text
     assert any("Scheduled Execution only" in r for r in ins.reasons)
+
+
+# ------------------------------------------------------------- (2) failing plants in whole runs
+
+NAN_SPEC = """\
+format = 1
+name = "nan_run"
+[run]
+steps = 60
+Ts = 0.1
+law = "output"
+[leader]
+S = [[1.0]]
+C = [[1.0]]
+r0 = [0.5]
+[graph]
+links = [[0, 1, 1.0], [1, 2, -1.0]]
+[[followers]]
+name = "good"
+delta = [0.2]
+fmu = { path = "AXIS", inputs = ["force.f"], outputs = ["mass.s"], model = "identify" }
+[[followers]]
+name = "failing"
+delta = [0.0]
+fmu = { path = "AXIS", inputs = ["force.f"], outputs = ["mass.s"], parameters = { "fault.nan_step" = NAN }, model = "identify" }
+"""
+
+
+def _cli(*args: str, cwd: Path):
+    import subprocess
+    import sys
+
+    return subprocess.run(
+        [sys.executable, "-m", "bipform.orchestrator.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+@pytest.mark.fmu
+@pytest.mark.parametrize("transport", ["local", "zenoh"])
+def test_non_finite_plant_output_ends_the_run_naming_it(fmus, tmp_path, transport):
+    """The FMU's output turns NaN at step 30: identification (200 steps) names it; with the
+    model given (validated over 20 steps) the run ends at step 30 naming the participant, the
+    FMU, the variable and the step, with the log complete up to step 29."""
+    from bipform.orchestrator.log.mcaplog import read_log
+
+    spec = tmp_path / "nan.toml"
+    spec.write_text(NAN_SPEC.replace("AXIS", str(fmus["axis"])).replace("NAN", "30.0"))
+    log = tmp_path / "nan.mcap"
+    # identification sees the NaN too (it steps the same FMU): the error names it there
+    r = _cli("run", str(spec), "--transport", transport, "-o", str(log), cwd=tmp_path)
+    assert r.returncode != 0
+    assert "follower failing: FMU axis.fmu: identification diverged" in r.stderr
+    assert "'mass.s' = nan at step 30" in r.stderr
+
+    # given model: the run itself meets the NaN
+    A, B, C, D = _axis_euler()
+    given = NAN_SPEC.replace("AXIS", str(fmus["axis"])).replace("NAN", "30.0")
+    model = f"A = {A.tolist()}\nB = {B.tolist()}\nC = {C.tolist()}\nD = 0\nx0 = [0.0, 0.0]\n"
+    parts = given.split("[[followers]]")
+    given = parts[0] + "".join(
+        "[[followers]]"
+        + p.replace('model = "identify"', 'model = "given", y_op = [0.5], identify_steps = 20')
+        + model
+        for p in parts[1:]
+    )
+    spec.write_text(given)
+    r = _cli("run", str(spec), "--transport", transport, "-o", str(log), cwd=tmp_path)
+    assert r.returncode != 0, r.stdout
+    assert (
+        "failing: FMU axis.fmu: output 'mass.s' = nan at step 30 (t = 3 s, after doStep of "
+        "step 29)" in r.stderr
+    ), r.stderr
+    assert "malformed" not in r.stderr and "timeout" not in r.stderr.lower()
+    data = read_log(log)
+    assert data.result["status"] == "error"
+    assert data.channels["/agent/2/y"].series(30).shape == (30, 1)
+    assert sorted(set(data.channels["/agent/2/y"].steps.tolist())) == list(range(30))
+
+
+# ------------------------------------------------------------------ the shipped scenario (Shown)
+
+
+@pytest.mark.fmu
+@pytest.mark.zenoh
+@pytest.mark.slow
+def test_physical_formation_runs_over_zenoh_verifies_and_plots(tmp_path):
+    """specs/physical_formation.toml: six third-party followers of six kinds design, run over
+    Zenoh, verify PASS (the run summary agrees) and plot."""
+    pytest.importorskip("pythonfmu")
+    pytest.importorskip("pythonfmu3")
+    import json
+    import shutil
+
+    spec_src = Path(__file__).resolve().parent.parent / "specs" / "physical_formation.toml"
+    shutil.copy(spec_src, tmp_path / spec_src.name)
+    spec_mod = importlib.util.spec_from_file_location(
+        "bipform_tp_build", THIRDPARTY / "build_fmus.py"
+    )
+    builder = importlib.util.module_from_spec(spec_mod)
+    spec_mod.loader.exec_module(builder)
+    builder.build_all(tmp_path / "thirdparty", physical=True)
+
+    log = tmp_path / "physical.mcap"
+    r = _cli("run", spec_src.name, "-o", str(log), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "status: ok" in r.stdout and "formation converged" in r.stdout
+    for text in (
+        "anchored: FMU anchor2d.fmu model identify, order 4",
+        "twoaxis: system x=axis.fmu + y=axis.fmu model identify, order 4",
+        "actuated: system act_x=actuator.fmu + act_y=actuator.fmu + msd=msd2d.fmu",
+        "static: FMU gain.fmu model identify, order 0",
+        "array: FMU lag3.fmu model identify, order 2",
+        "me: FMU osc_me.fmu model identify, order 4",
+    ):
+        assert text in r.stderr, r.stderr
+
+    v = _cli("verify", str(log), "--json", cwd=tmp_path)
+    assert v.returncode == 0, v.stdout + v.stderr
+    rep = json.loads(v.stdout)
+    checks = {c["name"]: c for c in rep["checks"]}
+    assert checks["consistency"]["passed"] and checks["replay"]["passed"]
+    tp = checks["formation"]["extra"]["third_party"]
+    assert sorted(tp) == ["1", "2", "3", "4", "5", "6"]
+    assert max(tp.values()) < 0.1 and tp["1"] < 1e-6  # the exactly linear ones converge
+
+    from bipform.orchestrator.log.mcaplog import read_log
+
+    ident = read_log(log).metadata["bipform.identified"]
+    assert json.loads(ident["anchored"])["y_op"] == pytest.approx([2.0, -1.0], abs=1e-9)
+    assert "CVode" in json.loads(ident["me"])["fit"]["integrator"]["solver"]
+
+    p = _cli("plot", str(log), "-o", str(tmp_path / "plots"), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert len(list((tmp_path / "plots").glob("*.png"))) == 3
