@@ -598,3 +598,39 @@ def test_physical_formation_runs_over_zenoh_verifies_and_plots(tmp_path):
     p = _cli("plot", str(log), "-o", str(tmp_path / "plots"), cwd=tmp_path)
     assert p.returncode == 0, p.stderr
     assert len(list((tmp_path / "plots").glob("*.png"))) == 3
+
+
+@pytest.mark.fmu
+def test_given_model_with_mapped_states_is_checked_by_plant_model_and_replay(fmus, tmp_path):
+    """Law (16) on two third-party FMUs whose model is given and whose states are mapped:
+    verify checks their plant model and replays them (within --tol-thirdparty), and the
+    exactly modelled (explicit Euler) plants agree to round-off."""
+    import json
+
+    A, B, C, D = _axis_euler()
+    model = f"A = {A.tolist()}\nB = {B.tolist()}\nC = {C.tolist()}\nD = 0\nx0 = [0.0, 0.0]\n"
+    text = NAN_SPEC.replace("AXIS", str(fmus["axis"])).replace('law = "output"', 'law = "state"')
+    text = text.replace('"fault.nan_step" = NAN', '"spring.s_rel0" = 0.0')
+    text = text.replace(
+        'parameters = { "spring.s_rel0"',
+        'states = ["mass.s", "mass.v"], parameters = { "spring.s_rel0"',
+    )
+    text = text.replace(
+        'outputs = ["mass.s"], model = "identify" }',
+        'outputs = ["mass.s"], states = ["mass.s", "mass.v"], parameters = { "spring.s_rel0" = 0.0 }, model = "identify" }',
+    )
+    text = text.replace('model = "identify"', 'model = "given"')
+    parts = text.split("[[followers]]")
+    text = parts[0] + "".join("[[followers]]" + p + model for p in parts[1:])
+    spec = tmp_path / "given.toml"
+    spec.write_text(text)
+    log = tmp_path / "given.mcap"
+    r = _cli("run", str(spec), "--transport", "local", "-o", str(log), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    v = _cli("verify", str(log), "--json", cwd=tmp_path)
+    assert v.returncode == 0, v.stdout
+    checks = {c["name"]: c for c in json.loads(v.stdout)["checks"]}
+    assert "against their given model" in checks["plant_model"]["detail"]
+    assert checks["plant_model"]["passed"]
+    tp = checks["replay"]["extra"]["third_party"]
+    assert sorted(tp) == ["1", "2"] and max(tp.values()) < 1e-9

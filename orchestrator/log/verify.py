@@ -909,10 +909,15 @@ def _check_derived(c: _Ctx) -> Check:
 def _check_plant(c: _Ctx) -> Check:
     sc = c.scenario
     w = _Worst()
+    w_tp: dict[int, _Worst] = {}
     with np.errstate(all="ignore"):
         for i, f in enumerate(sc.followers, start=1):
             if f.fmu is not None:
-                continue  # a third-party plant: its model is identified, not exact
+                # a third-party plant: its model (given, with mapped states) is checked
+                # within --tol-thirdparty; without recorded states there is nothing to check
+                if f.n and c.sig(i, "x").shape[1] == f.n:
+                    w_tp[i] = _plant_residual(c, i, f, _Worst())
+                continue
             x, u, y = c.sig(i, "x"), c.sig(i, "u"), c.sig(i, "y")
             if c.K >= 2:
                 pred = x @ f.A.T + u @ f.B.T
@@ -939,15 +944,46 @@ def _check_plant(c: _Ctx) -> Check:
                 _finite_rows(r[:-1], r[1:]),
                 1,
             )
-    passed = w.value <= c.law_tol and w.evaluated > 0
+    tp_ok = all(wi.value <= c.tol_thirdparty for wi in w_tp.values())
+    passed = w.value <= c.law_tol and w.evaluated > 0 and tp_ok
     detail = f"x(k+1) = A x + B u, y = C x + D u, r(k+1) = S_r r; tol {c.law_tol:g}"
-    if c.third_party:
-        detail += f"; third-party agents {sorted(c.third_party)} not checked"
+    if w_tp:
+        detail += (
+            f"; third-party agents with mapped states against their given model (affine: "
+            f"u - u_op, y - y_op) within {c.tol_thirdparty:g}: "
+            + ", ".join(f"{i}: {wi.value:.2g}" for i, wi in sorted(w_tp.items()))
+        )
+        if not tp_ok:
+            worst_tp = max(w_tp.values(), key=lambda wi: wi.value)
+            detail = f"worst: {worst_tp.where}; " + detail
+    rest = sorted(c.third_party - set(w_tp))
+    if rest:
+        detail += f"; third-party agents {rest} not checked (no recorded state)"
     if not passed:
         detail = f"worst: {w.where}; " + detail
     return Check(
         "plant_model", passed, f"max relative residual {w.value:.2g}", detail, value=w.value
     )
+
+
+def _plant_residual(c: _Ctx, i: int, f: Any, w: _Worst) -> _Worst:
+    """x(k+1) = A x + B (u - u_op), y = C x + D (u - u_op) + y_op on agent i's records."""
+    x, u, y = c.sig(i, "x"), c.sig(i, "u"), c.sig(i, "y")
+    du = u - f.u_offset[None, :]
+    dy = y - f.y_offset[None, :]
+    if c.K >= 2:
+        pred = x @ f.A.T + du @ f.B.T
+        scale = _abs(x) @ _abs(f.A).T + _abs(du) @ _abs(f.B).T
+        w.update(
+            _rel_residual(x[1:] - pred[:-1], scale[:-1]),
+            f"x of agent {i} at k={{k}}",
+            _finite_rows(x[:-1], u[:-1], x[1:]),
+            1,
+        )
+    pred = x @ f.C.T + du @ f.D.T
+    scale = _abs(x) @ _abs(f.C).T + _abs(du) @ _abs(f.D).T
+    w.update(_rel_residual(dy - pred, scale), f"y of agent {i} at k={{k}}", _finite_rows(x, u, y))
+    return w
 
 
 def _cmp(name: str, a: Any, b: Any, rel: float, out: list[tuple[float, str]]) -> None:
@@ -1007,10 +1043,29 @@ def _check_replay(c: _Ctx) -> Check:
 
     cmp(c.leader("r"), tr.r, "leader r", c.has(0, "r"))
     tp = c.third_party
+    # third-party agents: eta replays exactly (observers do not see plants); their plant
+    # signals against their (identified or given) model, within --tol-thirdparty
+    w_tp: dict[int, _Worst] = {}
+
+    def cmp_tp(i: int, rec: np.ndarray, sim: np.ndarray, label: str) -> None:
+        wi = w_tp.setdefault(i, _Worst())
+        if rec.shape != sim.shape or rec.shape[1] == 0:
+            return  # not recorded (no mapped state) or empty (a static plant's xhat)
+        with np.errstate(all="ignore"):
+            diff = np.where(np.isfinite(rec) | np.isfinite(sim), np.abs(rec - sim), 0.0)
+            scale = 1.0 + np.max(np.abs(np.where(np.isfinite(sim), sim, 0.0)), axis=1)
+        wi.update(diff / scale[:, None], label + " at k={k}", c.has(i, label.split()[0]))
+
     for i in range(1, c.N + 1):
         if i in tp:
-            # observers do not see plants: eta replays exactly; the plant itself does not
             cmp(c.sig(i, "eta"), tr.eta[:, i - 1], f"eta of agent {i}", c.has(i, "eta"))
+            sims_tp = {"u": tr.agent_u(i), "y": tr.y[:, i - 1], "e": tr.e[:, i - 1]}
+            if c.sig(i, "x").shape[1]:
+                sims_tp["x"] = tr.agent_x(i)
+            if tr.xhat is not None:
+                sims_tp["xhat"] = tr.agent_xhat(i)
+            for s, sim in sims_tp.items():
+                cmp_tp(i, c.sig(i, s), sim, f"{s} of agent {i}")
             continue
         sims = {
             "x": tr.agent_x(i),
@@ -1028,13 +1083,28 @@ def _check_replay(c: _Ctx) -> Check:
                 w.update(np.full((K, 1), np.inf), msg, c.has(i, s))
                 continue
             cmp(rec, sim, f"{s} of agent {i}", c.has(i, s))
-    passed = w.value <= c.rel and w.evaluated > 0
+    tp_ok = all(wi.value <= c.tol_thirdparty for wi in w_tp.values())
+    passed = w.value <= c.rel and w.evaluated > 0 and tp_ok
     detail = f"reference simulation with the log's gains, {K} steps; tol {c.rel:g}"
     if tp:
-        detail += f"; third-party agents {sorted(tp)}: eta only"
+        detail += (
+            f"; third-party agents {sorted(tp)}: eta exactly, u, y, e, xhat (x if mapped) "
+            f"against their models within {c.tol_thirdparty:g}: "
+            + ", ".join(f"{i}: {wi.value:.2g}" for i, wi in sorted(w_tp.items()))
+        )
     if not passed:
-        detail = f"worst: {w.where}; " + detail
-    return Check("replay", passed, f"max relative deviation {w.value:.2g}", detail, value=w.value)
+        worst_tp = max(w_tp.values(), key=lambda wi: wi.value, default=None)
+        where = w.where if w.value > c.rel or worst_tp is None else worst_tp.where
+        detail = f"worst: {where}; " + detail
+    extra = {"third_party": {str(i): _json_float(wi.value) for i, wi in sorted(w_tp.items())}}
+    return Check(
+        "replay",
+        passed,
+        f"max relative deviation {w.value:.2g}",
+        detail,
+        value=w.value,
+        extra=extra,
+    )
 
 
 def _sha256_file(p: Path) -> str:
