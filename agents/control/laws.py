@@ -128,7 +128,7 @@ class AgentConfig:
             i=int(obj["i"]),
             name=str(obj["name"]),
             law=obj["law"],
-            K1=empty_fix(K1, m, n) if A is not None else K1,
+            K1=K1,
             K2=_req(mat("K2")),
             K3=_req(mat("K3")),
             delta=delta,
