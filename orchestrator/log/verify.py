@@ -918,23 +918,7 @@ def _check_plant(c: _Ctx) -> Check:
                 if f.n and c.sig(i, "x").shape[1] == f.n:
                     w_tp[i] = _plant_residual(c, i, f, _Worst())
                 continue
-            x, u, y = c.sig(i, "x"), c.sig(i, "u"), c.sig(i, "y")
-            if c.K >= 2:
-                pred = x @ f.A.T + u @ f.B.T
-                scale = _abs(x) @ _abs(f.A).T + _abs(u) @ _abs(f.B).T
-                w.update(
-                    _rel_residual(x[1:] - pred[:-1], scale[:-1]),
-                    f"x of agent {i} at k={{k}}",
-                    _finite_rows(x[:-1], u[:-1], x[1:]),
-                    1,
-                )
-            pred = x @ f.C.T + u @ f.D.T
-            scale = _abs(x) @ _abs(f.C).T + _abs(u) @ _abs(f.D).T
-            w.update(
-                _rel_residual(y - pred, scale),
-                f"y of agent {i} at k={{k}}",
-                _finite_rows(x, u, y),
-            )
+            _plant_residual(c, i, f, w)
         r = c.leader("r")
         S = np.asarray(sc.leader.S, dtype=float)
         if c.K >= 2:
@@ -969,8 +953,7 @@ def _check_plant(c: _Ctx) -> Check:
 def _plant_residual(c: _Ctx, i: int, f: Any, w: _Worst) -> _Worst:
     """x(k+1) = A x + B (u - u_op), y = C x + D (u - u_op) + y_op on agent i's records."""
     x, u, y = c.sig(i, "x"), c.sig(i, "u"), c.sig(i, "y")
-    du = u - f.u_offset[None, :]
-    dy = y - f.y_offset[None, :]
+    du, dy = (u - f.u_offset[None, :], y - f.y_offset[None, :]) if f.affine else (u, y)
     if c.K >= 2:
         pred = x @ f.A.T + du @ f.B.T
         scale = _abs(x) @ _abs(f.A).T + _abs(du) @ _abs(f.B).T

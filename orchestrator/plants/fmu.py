@@ -297,17 +297,15 @@ class FmuPlant:
     def setup(self) -> None:
         """Instantiate, set parameters, initialise at t = 0."""
         import fmpy
-        from fmpy.fmi2 import FMU2Slave
-        from fmpy.fmi3 import FMU3Slave
 
         self._tmp = tempfile.mkdtemp(prefix=f"bipform-{self.name}-")
         unzip = fmpy.extract(str(self.path), unzipdir=self._tmp)
-        cls = FMU3Slave if self.fmi3 else FMU2Slave
+        cls, ident = self._instance_class()
         try:
             self._slave = cls(
                 guid=self.md.guid,
                 unzipDirectory=unzip,
-                modelIdentifier=self.md.coSimulation.modelIdentifier,
+                modelIdentifier=ident,
                 instanceName=self.name,
             )
         except Exception as exc:
@@ -341,6 +339,7 @@ class FmuPlant:
                 else:
                     s.setReal([v.valueReference], list(vals))
             s.exitInitializationMode()
+            self._initialised(s)
         except ParticipantError:
             raise
         except Exception as exc:
@@ -349,6 +348,16 @@ class FmuPlant:
                 participant=self.name,
             ) from None
         self._prepare_raw()
+
+    def _instance_class(self) -> tuple[Any, str]:
+        """The fmpy class that instantiates this FMU and the model identifier (here: CS)."""
+        from fmpy.fmi2 import FMU2Slave
+        from fmpy.fmi3 import FMU3Slave
+
+        return (FMU3Slave if self.fmi3 else FMU2Slave), self.md.coSimulation.modelIdentifier
+
+    def _initialised(self, s: Any) -> None:
+        """Called after exitInitializationMode (a Model Exchange plant's event iteration)."""
 
     def _prepare_raw(self) -> None:
         s: Any = self._slave

@@ -19,11 +19,7 @@ values are refused alike; only ``setup`` and ``do_step`` differ.
 from __future__ import annotations
 
 import math
-import shutil
-import tempfile
 from typing import Any
-
-import numpy as np
 
 from ...errors import ParticipantError
 from .fmu import FmuPlant
@@ -74,65 +70,20 @@ class MePlant(FmuPlant):
             "reset_at": "every communication point (the input is held over each Ts)",
         }
 
-    def setup(self) -> None:
-        import fmpy
+    def _instance_class(self) -> tuple[Any, str]:
         from fmpy.fmi2 import FMU2Model
         from fmpy.fmi3 import FMU3Model
 
-        me = self.md.modelExchange
-        self._tmp = tempfile.mkdtemp(prefix=f"bipform-{self.name}-")
-        unzip = fmpy.extract(str(self.path), unzipdir=self._tmp)
-        cls = FMU3Model if self.fmi3 else FMU2Model
-        try:
-            self._slave = cls(
-                guid=self.md.guid,
-                unzipDirectory=unzip,
-                modelIdentifier=me.modelIdentifier,
-                instanceName=self.name,
-            )
-        except Exception as exc:
-            shutil.rmtree(self._tmp, ignore_errors=True)
-            raise ParticipantError(
-                f"{self.name}: cannot load the binary of {self.path.name} for this platform: {exc}",
-                participant=self.name,
-            ) from None
-        if (self.md.generationTool or "").lower().startswith("pythonfmu"):
-            from .thirdparty import pythonfmu_exit_guard
+        return (FMU3Model if self.fmi3 else FMU2Model), self.md.modelExchange.modelIdentifier
 
-            pythonfmu_exit_guard()
+    def _initialised(self, s: Any) -> None:
+        self._event_iteration()
+        s.enterContinuousTimeMode()
+
+    def setup(self) -> None:
+        """FmuPlant's set-up (instantiate, parameters, initialisation), then the solver."""
+        super().setup()
         s: Any = self._slave
-        try:
-            if self.fmi3:
-                s.instantiate(loggingOn=True, logMessage=self._logger3)
-                s.enterInitializationMode(startTime=0.0)
-            else:
-                from .fmu import _FMI2_LOGS, _fmi2_callbacks
-
-                _FMI2_LOGS[self.name] = self._log
-                s.instantiate(callbacks=_fmi2_callbacks(), loggingOn=True)
-                s.setupExperiment(startTime=0.0)
-                s.enterInitializationMode()
-            self._alive = True
-            for nm, val in self._start_values.items():
-                v = self._by_name.get(nm)
-                if v is None:
-                    raise ParticipantError(f"{self.name}: no parameter {nm!r} in {self.path.name}")
-                vals = list(np.atleast_1d(np.asarray(val, dtype=float)))
-                if self.fmi3:
-                    s.setFloat64([v.valueReference], vals)
-                else:
-                    s.setReal([v.valueReference], vals)
-            s.exitInitializationMode()
-            self._event_iteration()
-            s.enterContinuousTimeMode()
-        except ParticipantError:
-            raise
-        except Exception as exc:  # fmpy raises FMICallException (a bare Exception subclass)
-            raise ParticipantError(
-                f"{self.name}: initialisation failed: {exc}{self._log_tail()}",
-                participant=self.name,
-            ) from None
-        self._prepare_raw()
         from fmpy.sundials import CVodeSolver
 
         nx = int(self.md.numberOfContinuousStates)
