@@ -634,3 +634,26 @@ def test_given_model_with_mapped_states_is_checked_by_plant_model_and_replay(fmu
     assert checks["plant_model"]["passed"]
     tp = checks["replay"]["extra"]["third_party"]
     assert sorted(tp) == ["1", "2"] and max(tp.values()) < 1e-9
+
+
+def test_third_party_follower_names_are_checked_like_the_others(tmp_path):
+    from bipform.orchestrator.spec import SpecError, loads_scenario
+
+    bad = NAN_SPEC.replace('name = "good"', 'name = "a/b"').replace("AXIS", "x.fmu")
+    bad = bad.replace('"fault.nan_step" = NAN', '"substeps" = 1')
+    with pytest.raises(SpecError, match=r"followers\[0\]\.name: expected a name of letters"):
+        loads_scenario(bad, "bad.toml")
+    dup = bad.replace('name = "a/b"', 'name = "failing"')
+    with pytest.raises(SpecError, match="duplicate follower name 'failing'"):
+        loads_scenario(dup, "dup.toml")
+    loop = bad.replace('name = "a/b"', 'name = "ok"').replace(
+        'fmu = { path = "x.fmu", inputs = ["force.f"], outputs = ["mass.s"], model = "identify" }',
+        'fmu = { inputs = ["a.u"], outputs = ["b.y"], model = "identify", components = '
+        '[{ name = "a", path = "a.fmu" }, { name = "b", path = "b.fmu" }], connections = '
+        '[{ from = "a.y", to = "b.u" }, { from = "b.y", to = "a.w" }] }',
+        1,
+    )
+    with pytest.raises(
+        SpecError, match=r"followers\[0\]\.fmu: connections: the components form a loop a -> b -> a"
+    ):
+        loads_scenario(loop, "loop.toml")
