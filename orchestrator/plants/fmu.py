@@ -487,7 +487,7 @@ class FmuPlant:
         if st > 1:
             self._fail("get outputs", st)
         o = self._o_buf
-        t = o.sum()
+        t = o.dot(o)
         if t - t:  # NaN or inf somewhere (or a finite overflow, which check_finite lets pass)
             self.check_finite(o, self._k)
         return o[: self.ny].copy(), o[self.ny :].copy()
@@ -504,7 +504,7 @@ class FmuPlant:
         if st > 1:
             self._fail("get outputs", st)
         y = self._o_buf[: self.ny]
-        t = y.sum()
+        t = y.dot(y)
         if t - t:
             self.check_finite(y, self._k, feedthrough=True)
         return y.copy()
@@ -793,7 +793,7 @@ class PlantBatch:
             if isinstance(part, _Run):
                 self._native(self._lib.bipform_batch_get, part)
                 o = self._o[part.o].copy()
-                t = o.sum()
+                t = o.dot(o)
                 if t - t:  # NaN or inf: the first plant with one raises its error
                     self._check_finite(part, o)
                 ys += [o[y] for y, _ in part.yx]
@@ -821,8 +821,9 @@ class PlantBatch:
                     o = self._o[part.o].copy()
                     for i, y in part.feed:
                         ys[i] = o[y]
-                        t = o[y].sum()
-                        if t - t:
+                    t = o.dot(o)
+                    if t - t:  # NaN or inf: the first feedthrough plant with one raises
+                        for i, y in part.feed:
                             p = self.plants[i]
                             assert isinstance(p, FmuPlant)
                             p.check_finite(o[y], self._step(), feedthrough=True)
