@@ -657,3 +657,53 @@ def test_third_party_follower_names_are_checked_like_the_others(tmp_path):
         SpecError, match=r"followers\[0\]\.fmu: connections: the components form a loop a -> b -> a"
     ):
         loads_scenario(loop, "loop.toml")
+
+
+@pytest.mark.zenoh
+@pytest.mark.fmu
+def test_non_finite_output_on_a_plant_host_is_named_alike(fmus, tmp_path):
+    """The same plant-boundary check runs on a plant host (it steps an FmuPlant there)."""
+    from test_hosts import _launcher, _reap, _text  # the plant-host helpers of test_hosts
+
+    from bipform.agents.control.design import design
+    from bipform.agents.control.laws import agent_configs
+    from bipform.errors import ParticipantError
+    from bipform.orchestrator.spec import load_scenario
+    from bipform.orchestrator.transport import RunSetup
+    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+
+    sc = load_scenario(Path(__file__).resolve().parent.parent / "specs" / "paper_example.toml")
+    procs: list = []
+    tr = ZenohTransport(
+        plants={"vehicle3": "lab-host"},
+        on_command=_launcher(procs, tmp_path / "logs"),
+        timeout=5,
+        join_timeout=30,
+    )
+    rp = tr.plant_factory(
+        fmus["axis"],
+        "vehicle3",  # a participant of the run (the host serves this FMU in its place)
+        inputs=["force.f"],
+        outputs=["mass.s"],
+        Ts=TS,
+        start_values={"fault.nan_step": 3.0},
+    )
+    setup = RunSetup("remote-nan", agent_configs(sc, design(sc)), secret=bytes(range(32)))
+    done = []
+    try:
+        tr.prepare(setup)
+        rp.setup()
+        with pytest.raises(ParticipantError) as info:
+            for k in range(10):
+                rp.get()
+                rp.set_inputs(np.zeros(1))
+                rp.do_step(k)
+                done.append(k)
+    finally:
+        tr.close()
+        _reap(procs)
+    msg = str(info.value)
+    assert "vehicle3: FMU axis.fmu: output 'mass.s' = nan at step 3" in msg, msg + _text(procs)
+    assert "plant host lab-host" in msg
+    # the host answers doStep(2) with y(3): that call raises, naming step 3
+    assert info.value.participant == "vehicle3" and done == [0, 1]
