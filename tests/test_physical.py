@@ -663,14 +663,14 @@ def test_third_party_follower_names_are_checked_like_the_others(tmp_path):
 @pytest.mark.fmu
 def test_non_finite_output_on_a_plant_host_is_named_alike(fmus, tmp_path):
     """The same plant-boundary check runs on a plant host (it steps an FmuPlant there)."""
-    from test_hosts import _launcher, _reap, _text  # the plant-host helpers of test_hosts
-
     from bipform.agents.control.design import design
     from bipform.agents.control.laws import agent_configs
-    from bipform.errors import ParticipantError
     from bipform.orchestrator.spec import load_scenario
     from bipform.orchestrator.transport import RunSetup
     from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from test_hosts import _launcher, _reap, _text  # the plant-host helpers of test_hosts
+
+    from bipform.errors import ParticipantError
 
     sc = load_scenario(Path(__file__).resolve().parent.parent / "specs" / "paper_example.toml")
     procs: list = []
