@@ -277,7 +277,7 @@ def test_model_exchange_fmu_without_its_functions_is_refused(tp, tmp_path):
     me = _rezip(tp["msd2d"], tmp_path / "msd2d_me.fmu", md=to_me)
     with pytest.raises(
         BipformError,
-        match=r"follower tp: FMU msd2d_me\.fmu cannot be used: the x86_64-linux binary of "
+        match=r"follower tp: FMU msd2d_me\.fmu cannot be used: the \S+ binary of "
         r"msd2d_me\.fmu does not load here: msd2d\.so exports no fmi2GetDerivatives",
     ):
         check_follower_fmu(_follower(me))
