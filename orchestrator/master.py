@@ -41,7 +41,7 @@ from ..agents.control.laws import agent_configs
 from ..agents.control.model import Law, Scenario
 from ..errors import BipformError
 from . import scratch
-from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord
+from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord, formation_converged
 from .plants.fmu import FmuPlant, Plant, PlantBatch, fmu_variables, read_fmu_description
 from .transport import AgentReply, ControllerTransport, LocalTransport, RunSetup
 
@@ -222,19 +222,41 @@ def third_party_plant(
     from ..fmus.builder import fmu_sha256
 
     ref = f.fmu
-    path = Path(ref.path)
-    try:
-        read_fmu_description(path)
-    except ValueError as exc:
-        raise BipformError(f"follower {f.name}: {exc}") from None
-    if infos is not None:
-        with zipfile.ZipFile(path) as z:
-            xml = z.read("modelDescription.xml").decode("utf-8")
-        infos.append(
-            FmuInfo(
-                participant=f.name, path=str(path), sha256=fmu_sha256(path), model_description=xml
+    comps = (
+        [(f"{f.name}.{c.name}", c.path) for c in ref.system.components]
+        if ref.system is not None
+        else [(f.name, ref.path)]
+    )
+    for participant, fpath in comps:
+        path = Path(fpath)
+        if not path.is_file():
+            raise BipformError(f"follower {f.name}: FMU file not found: {path}")
+        try:
+            read_fmu_description(path)
+        except ValueError as exc:
+            raise BipformError(f"follower {f.name}: {exc}") from None
+        if infos is not None:
+            with zipfile.ZipFile(path) as z:
+                xml = z.read("modelDescription.xml").decode("utf-8")
+            infos.append(
+                FmuInfo(
+                    participant=participant,
+                    path=str(path),
+                    sha256=fmu_sha256(path),
+                    model_description=xml,
+                )
             )
-        )
+    if ref.system is not None:
+        from .plants.system import SystemPlant
+
+        # a plant system is stepped here, component by component (not on a plant host)
+        return SystemPlant(ref.system, f.name, Ts=Ts, start_values=dict(ref.parameters))
+    path = Path(ref.path)
+    from .plants.thirdparty import _fmu_plant_class
+
+    cls = _fmu_plant_class(path)
+    if cls is not FmuPlant:  # a Model Exchange FMU is integrated here (fmpy's CVode)
+        factory = cls
     return (factory or FmuPlant)(
         path,
         f.name,
@@ -285,7 +307,7 @@ def run(
     for f in scenario.followers:
         if f.fmu is not None and law == "state" and len(f.fmu.states) != f.n:
             raise BipformError(
-                f"follower {f.name}: law (16) needs the state of {Path(f.fmu.path).name}, but "
+                f"follower {f.name}: law (16) needs the state of its {f.fmu.label}, but "
                 f"fmu.states maps {len(f.fmu.states)} of {f.n} states; "
                 "use law (50) (--controller output)"
             )
@@ -459,8 +481,12 @@ def _run(
         finally:
             for p in [leader, *fol]:
                 p.terminate()
-            if result.max_error_final is not None:
-                result.converged = bool(result.max_error_final < 1e-6)
+            if result.max_error_final is not None and last_e is not None:
+                # the rule bipform verify applies (third-party plants: THIRDPARTY_TOL)
+                result.converged = formation_converged(
+                    [float(np.max(np.abs(v), initial=0.0)) for v in last_e],
+                    [f.fmu is not None for f in scenario.followers],
+                )
             for ob in started:
                 try:
                     ob.finish(result)

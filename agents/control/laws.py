@@ -57,6 +57,10 @@ class AgentConfig:
     # (j, on_timeout, timeout s) with on_timeout "abort" or "hold-last"; links not named here
     # have no agent-side timeout (the orchestrator's step timeout bounds the run)
     link_policy: tuple[tuple[int, str, float], ...] = ()
+    # the plant's operating point (affine plant, Follower.u_op / y_op): u = u_op + deviation,
+    # the offset in deviations is delta - y_op, law (50)'s observer sees y - y_op; None: zero
+    u_op: np.ndarray | None = None
+    y_op: np.ndarray | None = None
 
     @property
     def neighbours(self) -> tuple[int, ...]:
@@ -90,6 +94,9 @@ class AgentConfig:
             "gGamma": arr(self.gGamma),
             "xhat0": arr(self.xhat0),
         }
+        for key in ("u_op", "y_op"):  # absent without an operating point (JSON unchanged)
+            if getattr(self, key) is not None:
+                out[key] = arr(getattr(self, key))
         if self.link_policy:  # absent when empty: the JSON of a run without policies is unchanged
             out["link_policy"] = [
                 {"from": j, "on_timeout": p, "timeout": t} for j, p, t in self.link_policy
@@ -107,26 +114,38 @@ class AgentConfig:
                 a = a.reshape(len(v), -1) if a.size else a.reshape(len(v), 0)
             return a
 
+        def empty_fix(a: np.ndarray | None, rows: int, cols: int) -> np.ndarray | None:
+            # an empty matrix travels as [] and loses its other dimension (a static plant,
+            # n = 0: B (0, m), C (p, 0), gamma Gamma (0, p)); restore it from the others
+            return np.zeros((rows, cols)) if a is not None and a.size == 0 else a
+
+        K1 = _req(mat("K1"))
+        delta = _req(mat("delta", 1))
+        A = mat("A")
+        n = 0 if A is None else int(A.shape[0])
+        m, p = int(K1.shape[0]), int(delta.shape[0])
         return cls(
             i=int(obj["i"]),
             name=str(obj["name"]),
             law=obj["law"],
-            K1=_req(mat("K1")),
+            K1=K1,
             K2=_req(mat("K2")),
             K3=_req(mat("K3")),
-            delta=_req(mat("delta", 1)),
+            delta=delta,
             S=_req(mat("S")),
             FH=_req(mat("FH")),
             mu=float(obj["mu"]),
             in_links=tuple((int(j), float(w)) for j, w in obj["in_links"]),
             eta0=_req(mat("eta0", 1)),
-            A=mat("A"),
-            B=mat("B"),
-            C=mat("C"),
+            A=A,
+            B=empty_fix(mat("B"), n, m),
+            C=empty_fix(mat("C"), p, n),
             D=mat("D"),
-            gGamma=mat("gGamma"),
+            gGamma=empty_fix(mat("gGamma"), n, p),
             xhat0=mat("xhat0", 1),
             link_policy=_link_policy(obj.get("link_policy")),
+            u_op=mat("u_op", 1),
+            y_op=mat("y_op", 1),
         )
 
 
@@ -195,6 +214,8 @@ def agent_configs(scenario: Scenario, design: Design) -> tuple[AgentConfig, ...]
                     if out_law
                     else None
                 ),
+                u_op=f.u_offset if f.affine else None,
+                y_op=f.y_offset if f.affine else None,
             )
         )
     return tuple(out)
@@ -210,7 +231,14 @@ class AgentController:
         self.eta = np.array(cfg.eta0, dtype=np.float64)
         self.xhat = None if cfg.xhat0 is None else np.array(cfg.xhat0, dtype=np.float64)
         self.u = np.zeros(cfg.m)
-        self._K3delta = cfg.K3 @ cfg.delta
+        if cfg.u_op is None and cfg.y_op is None:
+            self._K3delta = cfg.K3 @ cfg.delta
+            self._op: tuple[np.ndarray, np.ndarray] | None = None
+        else:  # an affine plant: u = u_op + K1 xhat + K2 eta + K3 (delta - y_op)
+            u_op = np.zeros(cfg.m) if cfg.u_op is None else np.asarray(cfg.u_op, dtype=float)
+            y_op = np.zeros(cfg.delta.shape[0]) if cfg.y_op is None else np.asarray(cfg.y_op, float)
+            self._K3delta = cfg.K3 @ (cfg.delta - y_op) + u_op
+            self._op = (u_op, y_op)
         # plain left-to-right addition (specs/protocol.md section 11; not sum(), which is
         # compensated from Python 3.12 on)
         abs_sum = 0.0
@@ -235,8 +263,13 @@ class AgentController:
                 if meas is None:
                     raise ValueError(f"agent {c.i}: law (50) needs y_i({k - 1}) at step {k}")
                 # xhat(k) = A xhat(k-1) + B u(k-1) - gamma Gamma (yhat(k-1) - y(k-1))
-                ytilde = c.C @ self.xhat + c.D @ self.u - meas
-                self.xhat = c.A @ self.xhat + c.B @ self.u - c.gGamma @ ytilde
+                if self._op is None:
+                    ytilde = c.C @ self.xhat + c.D @ self.u - meas
+                    self.xhat = c.A @ self.xhat + c.B @ self.u - c.gGamma @ ytilde
+                else:  # in deviations from the operating point
+                    du = self.u - self._op[0]
+                    ytilde = c.C @ self.xhat + c.D @ du - (meas - self._op[1])
+                    self.xhat = c.A @ self.xhat + c.B @ du - c.gGamma @ ytilde
             self.u = c.K1 @ self.xhat + c.K2 @ self.eta + self._K3delta
         return self.u
 

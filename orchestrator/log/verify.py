@@ -22,7 +22,8 @@ bipartite_signs    y_i - delta_i -> d_i y_r: the least-squares factor c_i of y_i
                    y_r over the last quarter of the run is d_i (group V1: +1, V2: -1).
 observer           max_i |eta_i - d_i r| at the last step < tol (Lemma 5 / (33)).
 estimator          max_i |xhat_i - x_i| at the last step < tol (law (50); skipped for (16)).
-consistency        u_i(k) = K1 x_i (or xhat_i) + K2 eta_i + K3 delta_i, eta_i(k+1) from the
+consistency        u_i(k) = K1 x_i (or xhat_i) + K2 eta_i + K3 delta_i (affine plants: u_i - u_op
+                   and delta_i - y_op, the deviations), eta_i(k+1) from the
                    recorded eta_j(k) on the signed links (design Lbar, d, g), and for law (50)
                    xhat_i(k+1): recorded data and the log's gains, relative residual <= 1e-12.
 derived_signals    recorded e_i, y_r and max_error equal their definitions from y_i and r.
@@ -66,6 +67,7 @@ from ...agents.control.design import design as make_design
 from ...agents.control.graph import SignedGraph
 from ...agents.control.refsim import simulate
 from ...argtypes import nonnegative_float, positive_float
+from ..observers import FORMATION_TOL, THIRDPARTY_TOL
 from .mcaplog import LogData, LogError, expected_topics, read_log
 from .seal import check_seals, log_key
 
@@ -196,10 +198,11 @@ def _json_float(v: float | None) -> float | str | None:
 # --------------------------------------------------------------------------- design I/O
 
 
-def _mat(v: Any, rows: int | None = None) -> np.ndarray:
+def _mat(v: Any, rows: int | None = None, cols: int = 0) -> np.ndarray:
     a = np.array(v, dtype=float)
     if a.ndim == 1 and rows is not None:
-        a = a.reshape(rows, -1)
+        # an empty matrix (a static plant: K1 (m, 0), Gamma (0, p)) needs its column count
+        a = a.reshape(rows, cols) if a.size == 0 else a.reshape(rows, -1)
     if a.ndim < 2:
         a = a.reshape(1, -1) if a.ndim == 1 else a.reshape(1, 1)
     return a
@@ -244,7 +247,7 @@ def design_from_json(obj: dict[str, Any]) -> Design:
                 K3=_mat(a["K3"], K1.shape[0]),
                 X=np.zeros((0, 0)),
                 U=np.zeros((0, 0)),
-                Gamma=_mat(a["Gamma"], K1.shape[1]),
+                Gamma=_mat(a["Gamma"], K1.shape[1], np.shape(a["K3"])[-1]),
                 gamma=float(a["gamma"]),
                 mu=float(a["mu"]),
                 d=float(a["d"]),
@@ -322,7 +325,7 @@ class _Worst:
         """res: (K, dim) residuals; valid: (K,) usable steps; ``label`` formats ``{k}``
         (the row index + ``offset``: 1 for residuals of step k + 1 stored at row k)."""
         self.skipped += int((~valid).sum())
-        if not valid.any():
+        if not valid.any() or res.size == 0:  # nothing to compare (a static plant's xhat)
             return
         r = np.where(valid[:, None], res, 0.0)
         r = np.where(np.isnan(r), np.inf, r)
@@ -355,7 +358,7 @@ class _Ctx:
         rate_margin: float,
         rel: float,
         law_tol: float,
-        tol_thirdparty: float = 0.1,
+        tol_thirdparty: float = THIRDPARTY_TOL,
         secret: bytes | None = None,
     ) -> None:
         self.log = log
@@ -604,12 +607,15 @@ def _check_formation(c: _Ctx) -> Check:
         return Check("formation", False, "no formation error recorded")
     tp = sorted(c.third_party)
     tp_fail = []
+    tp_final: dict[int, float] = {}
     for i in tp:
         e = c.sig(i, "e")
         v = float(np.max(np.abs(e[k]))) if e.shape[1] else 0.0
+        tp_final[i] = v
         if not (math.isfinite(v) and v < c.tol_thirdparty):
             tp_fail.append((i, v))
     own = c.own() or list(range(1, c.N + 1))
+    only_tp = not c.own()
     es = [c.sig(i, "e") for i in own]
     with np.errstate(invalid="ignore"):
         m = np.full(c.K, np.nan)
@@ -621,7 +627,8 @@ def _check_formation(c: _Ctx) -> Check:
     floor = 1e3 * EPS * _output_scale(c)
     rate, window = decay_rate(m[: k + 1], floor)
     bound = slow + c.rate_margin
-    conv = math.isfinite(final) and final < c.tol
+    # every agent third-party: the figure is theirs, judged by --tol-thirdparty (not --tol)
+    conv = math.isfinite(final) and final < (c.tol_thirdparty if only_tp else c.tol)
     if rate is None:
         rate_ok = True
         rate_txt = "at round-off from the start"
@@ -632,11 +639,17 @@ def _check_formation(c: _Ctx) -> Check:
     figure = f"max|e(k={k})| = {final:.3g}"
     detail = f"{rate_txt}; slowest mode {slow:.4g} (+ margin {c.rate_margin:g}); tol {c.tol:g}"
     if tp:
-        detail += f"; third-party agents {tp} (not in the figure): tol {c.tol_thirdparty:g}" + (
-            f", FAIL {[(i, round(v, 4)) for i, v in tp_fail]}" if tp_fail else ", pass"
+        where = "all agents: the figure" if only_tp else "not in the figure"
+        detail += (
+            f"; third-party agents {tp} ({where}): tol {c.tol_thirdparty:g}, max|e_i| "
+            + ", ".join(f"{i}: {v:.3g}" for i, v in tp_final.items())
+            + (f", FAIL {[(i, round(v, 4)) for i, v in tp_fail]}" if tp_fail else ", pass")
         )
     if not conv:
-        detail = f"not converged: {final:.3g} >= tol {c.tol:g}; " + detail
+        detail = (
+            f"not converged: {final:.3g} >= tol {c.tol_thirdparty if only_tp else c.tol:g}; "
+            + detail
+        )
     elif not rate_ok:
         detail = f"decays slower than the certificate: {rate:.4g} > {bound:.4g}; " + detail
     extra = {
@@ -645,6 +658,9 @@ def _check_formation(c: _Ctx) -> Check:
         "slowest_mode": slow,
         "bound": bound,
         "final_step": k,
+        "third_party": {str(i): _json_float(v) for i, v in tp_final.items()},
+        "tol": c.tol,
+        "tol_thirdparty": c.tol_thirdparty,
     }
     return Check(
         "formation", conv and rate_ok and not tp_fail, figure, detail, value=final, extra=extra
@@ -769,6 +785,10 @@ def _check_consistency(c: _Ctx) -> Check:
             eta = c.sig(i, "eta")
             u = c.sig(i, "u")
             dl = c.delta(i)
+            f = sc.followers[i - 1]
+            if f.affine:  # u = u_op + K1 x + K2 eta + K3 (delta - y_op): deviations
+                dl = dl - f.y_offset
+                u = u - f.u_offset[None, :]
             pred = xm @ a.K1.T + eta @ a.K2.T + (a.K3 @ dl)[None, :]
             scale = _abs(xm) @ _abs(a.K1).T + _abs(eta) @ _abs(a.K2).T + (_abs(a.K3) @ _abs(dl))
             valid = _finite_rows(xm, eta, u)
@@ -807,6 +827,9 @@ def _check_consistency(c: _Ctx) -> Check:
             for a, f in zip(dsg.agents, sc.followers, strict=True):
                 i = a.i
                 xh, u, y = c.sig(i, "xhat"), c.sig(i, "u"), c.sig(i, "y")
+                if f.affine:  # the observer of an affine plant works in deviations
+                    u = u - f.u_offset[None, :]
+                    y = y - f.y_offset[None, :]
                 gG = a.gamma * a.Gamma
                 yt = xh @ f.C.T + u @ f.D.T - y
                 pred = xh @ f.A.T + u @ f.B.T - yt @ gG.T
@@ -905,27 +928,16 @@ def _check_derived(c: _Ctx) -> Check:
 def _check_plant(c: _Ctx) -> Check:
     sc = c.scenario
     w = _Worst()
+    w_tp: dict[int, _Worst] = {}
     with np.errstate(all="ignore"):
         for i, f in enumerate(sc.followers, start=1):
             if f.fmu is not None:
-                continue  # a third-party plant: its model is identified, not exact
-            x, u, y = c.sig(i, "x"), c.sig(i, "u"), c.sig(i, "y")
-            if c.K >= 2:
-                pred = x @ f.A.T + u @ f.B.T
-                scale = _abs(x) @ _abs(f.A).T + _abs(u) @ _abs(f.B).T
-                w.update(
-                    _rel_residual(x[1:] - pred[:-1], scale[:-1]),
-                    f"x of agent {i} at k={{k}}",
-                    _finite_rows(x[:-1], u[:-1], x[1:]),
-                    1,
-                )
-            pred = x @ f.C.T + u @ f.D.T
-            scale = _abs(x) @ _abs(f.C).T + _abs(u) @ _abs(f.D).T
-            w.update(
-                _rel_residual(y - pred, scale),
-                f"y of agent {i} at k={{k}}",
-                _finite_rows(x, u, y),
-            )
+                # a third-party plant: its model (given, with mapped states) is checked
+                # within --tol-thirdparty; without recorded states there is nothing to check
+                if f.n and c.sig(i, "x").shape[1] == f.n:
+                    w_tp[i] = _plant_residual(c, i, f, _Worst())
+                continue
+            _plant_residual(c, i, f, w)
         r = c.leader("r")
         S = np.asarray(sc.leader.S, dtype=float)
         if c.K >= 2:
@@ -935,15 +947,45 @@ def _check_plant(c: _Ctx) -> Check:
                 _finite_rows(r[:-1], r[1:]),
                 1,
             )
-    passed = w.value <= c.law_tol and w.evaluated > 0
+    tp_ok = all(wi.value <= c.tol_thirdparty for wi in w_tp.values())
+    passed = w.value <= c.law_tol and w.evaluated > 0 and tp_ok
     detail = f"x(k+1) = A x + B u, y = C x + D u, r(k+1) = S_r r; tol {c.law_tol:g}"
-    if c.third_party:
-        detail += f"; third-party agents {sorted(c.third_party)} not checked"
+    if w_tp:
+        detail += (
+            f"; third-party agents with mapped states against their given model (affine: "
+            f"u - u_op, y - y_op) within {c.tol_thirdparty:g}: "
+            + ", ".join(f"{i}: {wi.value:.2g}" for i, wi in sorted(w_tp.items()))
+        )
+        if not tp_ok:
+            worst_tp = max(w_tp.values(), key=lambda wi: wi.value)
+            detail = f"worst: {worst_tp.where}; " + detail
+    rest = sorted(c.third_party - set(w_tp))
+    if rest:
+        detail += f"; third-party agents {rest} not checked (no recorded state)"
     if not passed:
         detail = f"worst: {w.where}; " + detail
     return Check(
         "plant_model", passed, f"max relative residual {w.value:.2g}", detail, value=w.value
     )
+
+
+def _plant_residual(c: _Ctx, i: int, f: Any, w: _Worst) -> _Worst:
+    """x(k+1) = A x + B (u - u_op), y = C x + D (u - u_op) + y_op on agent i's records."""
+    x, u, y = c.sig(i, "x"), c.sig(i, "u"), c.sig(i, "y")
+    du, dy = (u - f.u_offset[None, :], y - f.y_offset[None, :]) if f.affine else (u, y)
+    if c.K >= 2:
+        pred = x @ f.A.T + du @ f.B.T
+        scale = _abs(x) @ _abs(f.A).T + _abs(du) @ _abs(f.B).T
+        w.update(
+            _rel_residual(x[1:] - pred[:-1], scale[:-1]),
+            f"x of agent {i} at k={{k}}",
+            _finite_rows(x[:-1], u[:-1], x[1:]),
+            1,
+        )
+    pred = x @ f.C.T + du @ f.D.T
+    scale = _abs(x) @ _abs(f.C).T + _abs(du) @ _abs(f.D).T
+    w.update(_rel_residual(dy - pred, scale), f"y of agent {i} at k={{k}}", _finite_rows(x, u, y))
+    return w
 
 
 def _cmp(name: str, a: Any, b: Any, rel: float, out: list[tuple[float, str]]) -> None:
@@ -1003,10 +1045,29 @@ def _check_replay(c: _Ctx) -> Check:
 
     cmp(c.leader("r"), tr.r, "leader r", c.has(0, "r"))
     tp = c.third_party
+    # third-party agents: eta replays exactly (observers do not see plants); their plant
+    # signals against their (identified or given) model, within --tol-thirdparty
+    w_tp: dict[int, _Worst] = {}
+
+    def cmp_tp(i: int, rec: np.ndarray, sim: np.ndarray, label: str) -> None:
+        wi = w_tp.setdefault(i, _Worst())
+        if rec.shape != sim.shape or rec.shape[1] == 0:
+            return  # not recorded (no mapped state) or empty (a static plant's xhat)
+        with np.errstate(all="ignore"):
+            diff = np.where(np.isfinite(rec) | np.isfinite(sim), np.abs(rec - sim), 0.0)
+            scale = 1.0 + np.max(np.abs(np.where(np.isfinite(sim), sim, 0.0)), axis=1)
+        wi.update(diff / scale[:, None], label + " at k={k}", c.has(i, label.split()[0]))
+
     for i in range(1, c.N + 1):
         if i in tp:
-            # observers do not see plants: eta replays exactly; the plant itself does not
             cmp(c.sig(i, "eta"), tr.eta[:, i - 1], f"eta of agent {i}", c.has(i, "eta"))
+            sims_tp = {"u": tr.agent_u(i), "y": tr.y[:, i - 1], "e": tr.e[:, i - 1]}
+            if c.sig(i, "x").shape[1]:
+                sims_tp["x"] = tr.agent_x(i)
+            if tr.xhat is not None:
+                sims_tp["xhat"] = tr.agent_xhat(i)
+            for s, sim in sims_tp.items():
+                cmp_tp(i, c.sig(i, s), sim, f"{s} of agent {i}")
             continue
         sims = {
             "x": tr.agent_x(i),
@@ -1024,13 +1085,28 @@ def _check_replay(c: _Ctx) -> Check:
                 w.update(np.full((K, 1), np.inf), msg, c.has(i, s))
                 continue
             cmp(rec, sim, f"{s} of agent {i}", c.has(i, s))
-    passed = w.value <= c.rel and w.evaluated > 0
+    tp_ok = all(wi.value <= c.tol_thirdparty for wi in w_tp.values())
+    passed = w.value <= c.rel and w.evaluated > 0 and tp_ok
     detail = f"reference simulation with the log's gains, {K} steps; tol {c.rel:g}"
     if tp:
-        detail += f"; third-party agents {sorted(tp)}: eta only"
+        detail += (
+            f"; third-party agents {sorted(tp)}: eta exactly, u, y, e, xhat (x if mapped) "
+            f"against their models within {c.tol_thirdparty:g}: "
+            + ", ".join(f"{i}: {wi.value:.2g}" for i, wi in sorted(w_tp.items()))
+        )
     if not passed:
-        detail = f"worst: {w.where}; " + detail
-    return Check("replay", passed, f"max relative deviation {w.value:.2g}", detail, value=w.value)
+        worst_tp = max(w_tp.values(), key=lambda wi: wi.value, default=None)
+        where = w.where if w.value > c.rel or worst_tp is None else worst_tp.where
+        detail = f"worst: {where}; " + detail
+    extra = {"third_party": {str(i): _json_float(wi.value) for i, wi in sorted(w_tp.items())}}
+    return Check(
+        "replay",
+        passed,
+        f"max relative deviation {w.value:.2g}",
+        detail,
+        value=w.value,
+        extra=extra,
+    )
 
 
 def _sha256_file(p: Path) -> str:
@@ -1177,11 +1253,11 @@ _FRAMING_CHECKS = frozenset({"integrity", "run_status"})
 def verify_data(
     log: LogData,
     *,
-    tol: float = 1e-6,
+    tol: float = FORMATION_TOL,
     rate_margin: float = 0.1,
     rel: float = 1e-9,
     law_tol: float = 1e-12,
-    tol_thirdparty: float = 0.1,
+    tol_thirdparty: float = THIRDPARTY_TOL,
     secret: bytes | None = None,
     debug: bool = False,
 ) -> Report:
@@ -1261,7 +1337,7 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--tol",
         type=positive_float,
-        default=1e-6,
+        default=FORMATION_TOL,
         help="final formation / observer / estimator error bound (default 1e-6)",
     )
     ap.add_argument(
@@ -1285,7 +1361,7 @@ def verify_main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--tol-thirdparty",
         type=positive_float,
-        default=0.1,
+        default=THIRDPARTY_TOL,
         help="final formation error bound of agents whose plant is a third-party FMU "
         "(identified, possibly nonlinear; default 0.1)",
     )

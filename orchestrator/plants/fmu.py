@@ -26,6 +26,7 @@ import ctypes
 import functools
 import itertools
 import os
+import re
 import shutil
 import warnings
 from collections import deque
@@ -38,7 +39,89 @@ import numpy as np
 from ...errors import ParticipantError
 from .. import scratch
 
-__all__ = ["Plant", "FmuPlant", "PlantBatch", "fmu_variables", "read_fmu_description"]
+__all__ = [
+    "Plant",
+    "FmuPlant",
+    "PlantBatch",
+    "PlantValueError",
+    "fmu_variables",
+    "read_fmu_description",
+]
+
+
+class PlantValueError(ParticipantError):
+    """A plant produced a non-finite output or state (NaN, +-inf) at a step.
+
+    Raised at the plant boundary, before the value reaches a controller or the log; names
+    the participant, the FMU file, the variable and the step (``variable``, ``step``).
+    """
+
+    def __init__(
+        self, message: str, *, participant: str, step: int, variable: str, value: float
+    ) -> None:
+        super().__init__(message, participant=participant, step=step)
+        self.variable = variable
+        self.value = value
+
+
+def variable_shape(var: Any, by_vr: dict[int, Any]) -> tuple[int, ...]:
+    """An FMI 3 variable's array shape; dimensions given by structural parameters resolved.
+
+    ``by_vr``: the model's variables by value reference. A dimension that cannot be resolved
+    is -1. Scalars (and every FMI 2 variable) have the shape ().
+    """
+    out = []
+    for d in getattr(var, "dimensions", None) or []:
+        if d.start not in (None, ""):
+            out.append(int(d.start))
+            continue
+        ref = by_vr.get(int(d.valueReference)) if d.valueReference is not None else None
+        try:
+            out.append(int(ref.start) if ref is not None and ref.start is not None else -1)
+        except (TypeError, ValueError):
+            out.append(-1)
+    return tuple(out)
+
+
+_ELEMENT = re.compile(r"^(?P<base>.+)\[(?P<idx>\s*\d+\s*(?:,\s*\d+\s*)*)\]$")
+
+
+def resolve_value(
+    md: Any, name: str, by_name: dict[str, Any], by_vr: dict[int, Any]
+) -> tuple[Any, tuple[int, ...], int | None] | None:
+    """(variable, its shape, flat 0-based element or None for the whole variable) of a name.
+
+    ``name`` is a variable's name (FMI 2 scalars such as ``u[1]`` are names too), or, for an
+    FMI 3 array variable ``u``, ``u[i]`` / ``u[i,j]`` (1-based, row-major). None: no such
+    variable or element.
+    """
+    v = by_name.get(name)
+    if v is not None:
+        return v, variable_shape(v, by_vr), None
+    m = _ELEMENT.match(name)
+    if m is None or not md.fmiVersion.startswith("3"):
+        return None
+    v = by_name.get(m.group("base"))
+    if v is None:
+        return None
+    shape = variable_shape(v, by_vr)
+    idx = [int(t) for t in m.group("idx").split(",")]
+    if len(idx) != len(shape) or any(not 1 <= i <= n for i, n in zip(idx, shape)):
+        return None
+    flat = 0
+    for i, n in zip(idx, shape):
+        flat = flat * n + (i - 1)
+    return v, shape, flat
+
+
+def _labels(names: Sequence[str], size: int) -> list[str]:
+    """One label per value: the names themselves, or ``name[i]`` for FMI 3 arrays (1-based)."""
+    if len(names) == size:
+        return list(names)
+    if len(names) == 1:
+        return [f"{names[0]}[{i}]" for i in range(1, size + 1)]
+    return [f"value {i} of {', '.join(names)}" for i in range(1, size + 1)]
+
 
 _STATUS = ["OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING"]
 
@@ -166,6 +249,9 @@ class FmuPlant:
     has_feedthrough : whether y depends on u (then ``get_outputs`` after ``set_inputs``).
     """
 
+    #: the FMI interface this class steps ("model_exchange": :class:`~.me.MePlant`)
+    INTERFACE = "co_simulation"
+
     def __init__(
         self,
         path: str | Path,
@@ -190,30 +276,68 @@ class FmuPlant:
         except ValueError as exc:
             raise ParticipantError(f"{name}: {exc}", participant=name) from None
         self.fmi3 = self.md.fmiVersion.startswith("3")
-        if self.md.coSimulation is None:
+        if self.INTERFACE == "co_simulation" and self.md.coSimulation is None:
             raise ParticipantError(
-                f"{name}: {self.path.name} has no Co-Simulation interface (Model Exchange only)",
+                f"{name}: {self.path.name} has no Co-Simulation interface"
+                + (" (Model Exchange only: MePlant)" if self.md.modelExchange else ""),
                 participant=name,
             )
+        if self.INTERFACE == "model_exchange" and self.md.modelExchange is None:
+            raise ParticipantError(
+                f"{name}: {self.path.name} has no Model Exchange interface", participant=name
+            )
         by_name = {v.name: v for v in self.md.modelVariables}
+        by_vr = {int(v.valueReference): v for v in self.md.modelVariables}
         self._by_name = by_name
-
-        def vrs(names: Sequence[str], what: str) -> list[int]:
+        # each name: (value reference, values behind it, element or None, labels)
+        resolved: dict[str, list[tuple[int, int, int | None, list[str]]]] = {}
+        for what, names in (("input", inputs), ("output", outputs), ("state", states)):
             out = []
             for nm in names:
-                if nm not in by_name:
+                r = resolve_value(self.md, nm, by_name, by_vr)
+                if r is None:
                     raise ParticipantError(
                         f"{name}: {self.path.name} has no variable {nm!r} ({what})",
                         participant=name,
                     )
-                out.append(by_name[nm].valueReference)
-            return out
-
-        self._vr_u = vrs(inputs, "input")
-        self._vr_y = vrs(outputs, "output")
-        self._vr_x = vrs(states, "state")
-        nu, ny, nx = sizes if sizes is not None else (len(inputs), len(outputs), len(states))
+                v, shape, elem = r
+                size = int(np.prod(shape)) if shape else 1
+                if elem is None and shape and size < 0:
+                    raise ParticipantError(
+                        f"{name}: {self.path.name}: the size of array {nm!r} is not known "
+                        f"(dimensions {list(shape)})",
+                        participant=name,
+                    )
+                labels = (
+                    [nm]
+                    if elem is not None or not shape
+                    else [f"{nm}[{i}]" for i in range(1, size + 1)]
+                )
+                out.append((int(v.valueReference), size, elem, labels))
+            resolved[what] = out
+        #: elements of FMI 3 arrays are mapped: whole arrays are read and written, and the
+        #: mapped values gathered / scattered (such a plant is stepped on its own, not batched)
+        self._gather = any(e is not None for r in resolved.values() for _, _, e, _ in r)
+        self._vr_u = [vr for vr, *_ in resolved["input"]]
+        self._vr_y = [vr for vr, *_ in resolved["output"]]
+        self._vr_x = [vr for vr, *_ in resolved["state"]]
+        self._resolved = resolved
+        if sizes is not None:
+            nu, ny, nx = sizes
+        else:
+            nu, ny, nx = (
+                sum(len(lab) for *_, lab in resolved[w]) for w in ("input", "output", "state")
+            )
         self.nu, self.ny, self.nx = nu, ny, nx
+        #: one label per output value, then per state value (non-finite value errors)
+        if sizes is not None:
+            self._value_labels = [("output", n) for n in _labels(outputs, ny)] + [
+                ("state", n) for n in _labels(states, nx)
+            ]
+        else:
+            self._value_labels = [
+                (w, lab) for w in ("output", "state") for *_, labs in resolved[w] for lab in labs
+            ]
         self._tmp = ""
         self._slave = None
         self._k = 0
@@ -223,17 +347,15 @@ class FmuPlant:
     def setup(self) -> None:
         """Instantiate, set parameters, initialise at t = 0."""
         import fmpy
-        from fmpy.fmi2 import FMU2Slave
-        from fmpy.fmi3 import FMU3Slave
 
         self._tmp = scratch.mkdtemp(prefix=f"bipform-{self.name}-")
         unzip = fmpy.extract(str(self.path), unzipdir=self._tmp)
-        cls = FMU3Slave if self.fmi3 else FMU2Slave
+        cls, ident = self._instance_class()
         try:
             self._slave = cls(
                 guid=self.md.guid,
                 unzipDirectory=unzip,
-                modelIdentifier=self.md.coSimulation.modelIdentifier,
+                modelIdentifier=ident,
                 instanceName=self.name,
             )
         except Exception as exc:
@@ -267,6 +389,7 @@ class FmuPlant:
                 else:
                     s.setReal([v.valueReference], list(vals))
             s.exitInitializationMode()
+            self._initialised(s)
         except ParticipantError:
             raise
         except Exception as exc:
@@ -275,6 +398,16 @@ class FmuPlant:
                 participant=self.name,
             ) from None
         self._prepare_raw()
+
+    def _instance_class(self) -> tuple[Any, str]:
+        """The fmpy class that instantiates this FMU and the model identifier (here: CS)."""
+        from fmpy.fmi2 import FMU2Slave
+        from fmpy.fmi3 import FMU3Slave
+
+        return (FMU3Slave if self.fmi3 else FMU2Slave), self.md.coSimulation.modelIdentifier
+
+    def _initialised(self, s: Any) -> None:
+        """Called after exitInitializationMode (a Model Exchange plant's event iteration)."""
 
     def _prepare_raw(self) -> None:
         s: Any = self._slave
@@ -293,6 +426,9 @@ class FmuPlant:
             self._set = f["fmi2SetReal"]
             self._get = f["fmi2GetReal"]
             self._do = f["fmi2DoStep"]
+        if self._gather:
+            self._prepare_gather(VR)
+            return
         self._u_vr = (VR * len(self._vr_u))(*self._vr_u)
         out_vr = self._vr_y + self._vr_x
         self._o_vr = (VR * len(out_vr))(*out_vr)
@@ -301,6 +437,48 @@ class FmuPlant:
         self._o_buf = np.zeros(self.ny + self.nx)
         self._u_ptr = self._u_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
         self._o_ptr = self._o_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+    def _prepare_gather(self, VR: Any) -> None:
+        """Whole-array buffers and the index of every mapped value in them (FMI 3 elements)."""
+
+        def layout(entries: list[tuple[int, int, int | None, list[str]]]):
+            vrs: list[int] = []
+            at: dict[int, int] = {}
+            total = 0
+            idx: list[int] = []
+            for vr, size, elem, labels in entries:
+                if vr not in at:
+                    at[vr] = total
+                    vrs.append(vr)
+                    total += size
+                if elem is not None:
+                    idx.append(at[vr] + elem)
+                else:
+                    idx.extend(range(at[vr], at[vr] + len(labels)))
+            return vrs, total, np.array(idx, dtype=np.intp)
+
+        u_vrs, nu_all, self._u_idx = layout(self._resolved["input"])
+        o_vrs, no_all, self._o_idx = layout(self._resolved["output"] + self._resolved["state"])
+        self._u_vr = (VR * len(u_vrs))(*u_vrs)
+        self._o_vr = (VR * len(o_vrs))(*o_vrs)
+        self._y_vr = self._o_vr
+        self._u_all = np.zeros(nu_all)
+        self._o_all = np.zeros(no_all)
+        self._u_ptr = self._u_all.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        self._o_ptr = self._o_all.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        self._u_buf = np.zeros(self.nu)
+        self._o_buf = np.zeros(self.ny + self.nx)
+        if len(u_vrs):  # the unmapped elements of an input array keep their values
+            st = self._get(self._c, self._u_vr, len(u_vrs), self._u_ptr, nu_all)
+            if st > 1:
+                self._fail("get inputs", st)
+
+    def _read_gather(self) -> np.ndarray:
+        st = self._get(self._c, self._o_vr, len(self._o_vr), self._o_ptr, self._o_all.size)
+        if st > 1:
+            self._fail("get outputs", st)
+        self._o_buf[:] = self._o_all[self._o_idx]
+        return self._o_buf
 
     def _batch_entry(self) -> _BatchPlant:
         """This plant's FMI calls for the batched stepper (its buffers are set by the batch)."""
@@ -332,6 +510,12 @@ class FmuPlant:
     def set_inputs(self, u: np.ndarray) -> None:
         if not self.nu:
             return
+        if self._gather:
+            self._u_all[self._u_idx] = u
+            st = self._set(self._c, self._u_vr, len(self._u_vr), self._u_ptr, self._u_all.size)
+            if st > 1:
+                self._fail("set inputs", st)
+            return
         self._u_buf[:] = u
         if self.fmi3:
             st = self._set(self._c, self._u_vr, len(self._u_vr), self._u_ptr, self.nu)
@@ -343,23 +527,37 @@ class FmuPlant:
     def get(self) -> tuple[np.ndarray, np.ndarray]:
         """(y, x) now (copies)."""
         n = len(self._o_vr)
-        if self.fmi3:
+        if self._gather:
+            self._read_gather()
+            st = 0
+        elif self.fmi3:
             st = self._get(self._c, self._o_vr, n, self._o_ptr, self.ny + self.nx)
         else:
             st = self._get(self._c, self._o_vr, n, self._o_ptr)
         if st > 1:
             self._fail("get outputs", st)
-        return self._o_buf[: self.ny].copy(), self._o_buf[self.ny :].copy()
+        o = self._o_buf
+        t = o.dot(o)
+        if t - t:  # NaN or inf somewhere (or a finite overflow, which check_finite lets pass)
+            self.check_finite(o, self._k)
+        return o[: self.ny].copy(), o[self.ny :].copy()
 
     def get_outputs(self) -> np.ndarray:
         """y now (a copy); cheaper than :meth:`get` when only y changed (feedthrough)."""
-        if self.fmi3:
+        if self._gather:
+            self._read_gather()
+            st = 0
+        elif self.fmi3:
             st = self._get(self._c, self._y_vr, len(self._y_vr), self._o_ptr, self.ny)
         else:
             st = self._get(self._c, self._y_vr, len(self._y_vr), self._o_ptr)
         if st > 1:
             self._fail("get outputs", st)
-        return self._o_buf[: self.ny].copy()
+        y = self._o_buf[: self.ny]
+        t = y.dot(y)
+        if t - t:
+            self.check_finite(y, self._k, feedthrough=True)
+        return y.copy()
 
     def do_step(self, k: int) -> None:
         """Advance from k*Ts to (k+1)*Ts (time computed from k, never accumulated)."""
@@ -433,6 +631,34 @@ class FmuPlant:
             self._tmp = ""
 
     # -- errors ------------------------------------------------------------------------------
+    def check_finite(self, values: np.ndarray, k: int, *, feedthrough: bool = False) -> None:
+        """Raise :class:`PlantValueError` if ``values`` (y, then x, as read) is not finite.
+
+        ``k``: the step whose values these are (y(k), x(k): read after doStep of step k - 1,
+        or, ``feedthrough``, after setting u(k)).
+        """
+        bad = np.flatnonzero(~np.isfinite(values))
+        if not bad.size:
+            return
+        j = int(bad[0])
+        role, var = self._value_labels[j]
+        when = (
+            f"after setting u({k})"
+            if feedthrough
+            else ("at initialisation" if k == 0 else f"after doStep of step {k - 1}")
+        )
+        others = f" (and {bad.size - 1} more values)" if bad.size > 1 else ""
+        raise PlantValueError(
+            f"{self.name}: FMU {self.path.name}: {role} {var!r} = {float(values[j])!r} at step {k} "
+            f"(t = {k * self.Ts:g} s, {when}){others}: the plant diverged or failed "
+            "(an unstable or stiff integration at this Ts, or an input outside its range); "
+            f"the run stops at step {k}{self._log_tail()}",
+            participant=self.name,
+            step=k,
+            variable=var,
+            value=float(values[j]),
+        )
+
     def _fail(self, what: str, status: int, k: int | None = None) -> NoReturn:
         k = self._k if k is None else k
         label = _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
@@ -526,8 +752,10 @@ def _batch_library() -> ctypes.CDLL | None:
 
 def _batchable(p: Plant) -> bool:
     """An FmuPlant whose hot loop is FmuPlant's own (a subclass overriding it keeps its calls)."""
-    return isinstance(p, FmuPlant) and all(
-        getattr(type(p), m) is getattr(FmuPlant, m) for m in _HOT_LOOP
+    return (
+        isinstance(p, FmuPlant)
+        and not p._gather
+        and all(getattr(type(p), m) is getattr(FmuPlant, m) for m in _HOT_LOOP)
     )
 
 
@@ -615,6 +843,9 @@ class PlantBatch:
             if isinstance(part, _Run):
                 self._native(self._lib.bipform_batch_get, part)
                 o = self._o[part.o].copy()
+                t = o.dot(o)
+                if t - t:  # NaN or inf: the first plant with one raises its error
+                    self._check_finite(part, o)
                 ys += [o[y] for y, _ in part.yx]
                 xs += [o[x] for _, x in part.yx]
             else:
@@ -640,6 +871,12 @@ class PlantBatch:
                     o = self._o[part.o].copy()
                     for i, y in part.feed:
                         ys[i] = o[y]
+                    t = o.dot(o)
+                    if t - t:  # NaN or inf: the first feedthrough plant with one raises
+                        for i, y in part.feed:
+                            p = self.plants[i]
+                            assert isinstance(p, FmuPlant)
+                            p.check_finite(o[y], self._step(), feedthrough=True)
             else:
                 i, p = part
                 p.set_inputs(us[i])
@@ -655,6 +892,18 @@ class PlantBatch:
             else:
                 part[1].do_step(k)
         self._k = k + 1
+
+    def _step(self) -> int:
+        """The step the plants are at: the batch's count, else the first FmuPlant's."""
+        if self._k is not None:
+            return self._k
+        return self._batched[0]._k if self._batched else 0
+
+    def _check_finite(self, run: _Run, o: np.ndarray) -> None:
+        k = self._step()
+        for n, (y, x) in enumerate(run.yx):
+            p = self._batched[run.lo + n]
+            p.check_finite(np.concatenate([o[y], o[x]]), k)
 
     def _native(self, phase: Any, run: _Run, *step: int) -> None:
         """One phase of the batched stepper on ``run``: the first failing FMU raises its error."""

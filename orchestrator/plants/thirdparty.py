@@ -52,17 +52,18 @@ import numpy as np
 
 from ...agents.control.identify import (
     IdentificationError,
-    estimate_initial_state,
+    estimate_operating_point,
     fit_errors,
     identify_from_pulses,
     simulate_lti,
 )
 from ...agents.control.model import Follower, Scenario, frozen_array
 from ...errors import BipformError, ParticipantError
-from .fmu import read_fmu_description
+from .fmu import PlantValueError, read_fmu_description
 
 if TYPE_CHECKING:
     from .fmu import FmuPlant
+    from .system import SystemPlant
 
 __all__ = [
     "IdentificationError",
@@ -72,6 +73,9 @@ __all__ = [
     "inspect_fmu",
     "inspect_main",
     "check_follower_fmu",
+    "check_follower_plant",
+    "PlantInspection",
+    "follower_plant",
     "identify_follower",
     "check_given_model",
     "resolve_scenario",
@@ -147,6 +151,7 @@ class FmuInspection:
     needs_execution_tool: bool
     variables: tuple[VariableInfo, ...]
     reasons: tuple[str, ...] = field(default=())
+    scheduled_execution: bool = False
 
     @property
     def usable(self) -> bool:
@@ -182,7 +187,11 @@ class FmuInspection:
         if self.co_simulation:
             kinds.append(f"Co-Simulation (modelIdentifier {self.model_identifier})")
         if self.model_exchange:
-            kinds.append("Model Exchange")
+            kinds.append(
+                "Model Exchange" + ("" if self.co_simulation else " (integrated by fmpy's CVode)")
+            )
+        if self.scheduled_execution:
+            kinds.append("Scheduled Execution")
         lines = [
             f"FMU          {self.path}",
             f"model        {self.model_name}  (FMI {self.fmi_version}"
@@ -192,7 +201,8 @@ class FmuInspection:
             lines.append(f"description  {self.description}")
         lines.append(
             f"kind         {' + '.join(kinds) if kinds else 'none declared'}"
-            f"   [CS: {yn(self.co_simulation)}, ME: {yn(self.model_exchange)}]"
+            f"   [CS: {yn(self.co_simulation)}, ME: {yn(self.model_exchange)}"
+            + (", SE: yes]" if self.scheduled_execution else "]")
         )
         here = "binary present" if self.binary_here else "NO binary"
         if self.binary_here:
@@ -247,8 +257,12 @@ class FmuInspection:
             lines.append(
                 ("  " + "  ".join(f"{r[c]:<{widths[c]}}" for c in range(4)) + "  " + r[4]).rstrip()
             )
-        ins = [v.name for v in self.by_causality("input") if v.is_real and v.is_scalar]
-        outs = [v.name for v in self.by_causality("output") if v.is_real and v.is_scalar]
+
+        def shown(v: VariableInfo) -> str:  # arrays map whole or by element (u[1])
+            return v.name + (f"[{'x'.join(map(str, v.shape))}]" if v.shape else "")
+
+        ins = [shown(v) for v in self.by_causality("input") if v.is_real]
+        outs = [shown(v) for v in self.by_causality("output") if v.is_real]
         if self.usable:
             lines.append(
                 f"follower     usable: yes -- real inputs (u): {', '.join(ins)}; "
@@ -266,8 +280,8 @@ def _binary_dir(fmi_version: str) -> str:
     return fmpy.platform_tuple if fmi_version.startswith("3") else fmpy.platform
 
 
-def _try_load(path: Path, member: str, fmi3: bool) -> tuple[bool, str]:
-    """Extract one binary and dlopen it; (loads, error)."""
+def _try_load(path: Path, member: str, fmi3: bool, kind: str = "cs") -> tuple[bool, str]:
+    """Extract one binary and dlopen it; (loads, error). ``kind``: cs, me or se."""
     import _ctypes
 
     tmp = tempfile.mkdtemp(prefix="bipform-inspect-")
@@ -279,14 +293,16 @@ def _try_load(path: Path, member: str, fmi3: bool) -> tuple[bool, str]:
             lib = ctypes.CDLL(str(target))
         except OSError as exc:
             return False, str(exc).replace(str(target), Path(member).name)
+        symbol = {
+            "cs": "fmi3DoStep" if fmi3 else "fmi2DoStep",
+            "me": "fmi3GetContinuousStateDerivatives" if fmi3 else "fmi2GetDerivatives",
+            "se": "fmi3ActivateModelPartition",
+        }[kind]
         try:
-            getattr(lib, "fmi3DoStep" if fmi3 else "fmi2DoStep")
+            getattr(lib, symbol)
             ok, err = True, ""
         except AttributeError:
-            ok, err = (
-                False,
-                f"{Path(member).name} exports no {'fmi3DoStep' if fmi3 else 'fmi2DoStep'}",
-            )
+            ok, err = False, f"{Path(member).name} exports no {symbol}"
         try:
             _ctypes.dlclose(lib._handle)
         except OSError:  # pragma: no cover - a pinned library stays loaded, harmless
@@ -318,9 +334,10 @@ def inspect_fmu(path: str | Path, *, load: bool = True) -> FmuInspection:
     fmi3 = md.fmiVersion.startswith("3")
     cs = md.coSimulation
     me = md.modelExchange
-    ident = (
-        cs.modelIdentifier if cs is not None else (me.modelIdentifier if me is not None else None)
-    )
+    se = getattr(md, "scheduledExecution", None)
+    iface = cs or me or se
+    ident = iface.modelIdentifier if iface is not None else None
+    kind = "cs" if cs is not None else ("me" if me is not None else "se")
     plats = sorted(
         {
             n.split("/")[1]
@@ -335,8 +352,9 @@ def inspect_fmu(path: str | Path, *, load: bool = True) -> FmuInspection:
     loads: bool | None = None
     load_error = ""
     if binary_here and load:
-        loads, load_error = _try_load(path, member, fmi3)
-    variables = tuple(_variable_info(v) for v in md.modelVariables)
+        loads, load_error = _try_load(path, member, fmi3, kind)
+    by_vr = {int(v.valueReference): v for v in md.modelVariables}
+    variables = tuple(_variable_info(v, by_vr) for v in md.modelVariables)
     de = md.defaultExperiment
     default_step = float(de.stepSize) if de is not None and de.stepSize not in (None, "") else None
     fixed = getattr(cs, "fixedInternalStepSize", None) if cs is not None else None
@@ -361,20 +379,19 @@ def inspect_fmu(path: str | Path, *, load: bool = True) -> FmuInspection:
         else None,
         fixed_step=float(fixed) if fixed not in (None, "") else None,
         default_step=default_step,
-        can_get_set_state=bool((cs or me).canGetAndSetFMUstate)
-        if (cs or me) is not None
-        else False,
-        can_serialize_state=bool((cs or me).canSerializeFMUstate)
-        if (cs or me) is not None
-        else False,
-        needs_execution_tool=bool(getattr(cs or me, "needsExecutionTool", False)),
+        can_get_set_state=bool(getattr(iface, "canGetAndSetFMUstate", False)),
+        can_serialize_state=bool(getattr(iface, "canSerializeFMUstate", False)),
+        needs_execution_tool=bool(getattr(iface, "needsExecutionTool", False)),
         variables=variables,
+        scheduled_execution=se is not None,
     )
     return dataclasses.replace(ins, reasons=tuple(_general_problems(ins)))
 
 
-def _variable_info(v: Any) -> VariableInfo:
-    shape = tuple(int(d.start) if d.start is not None else -1 for d in (v.dimensions or []))
+def _variable_info(v: Any, by_vr: dict[int, Any]) -> VariableInfo:
+    from .fmu import variable_shape
+
+    shape = variable_shape(v, by_vr)  # dimensions by structural parameters resolved
     return VariableInfo(
         name=v.name,
         causality=str(v.causality or "local"),
@@ -401,13 +418,18 @@ def _general_problems(ins: FmuInspection) -> list[str]:
     """Why this FMU cannot be a follower at all (independent of a mapping)."""
     name = Path(ins.path).name
     out = []
-    if not ins.co_simulation:
-        kind = "Model Exchange only" if ins.model_exchange else "no FMI interface declared"
-        out.append(
-            f"{name} is {kind} (no <CoSimulation>): bipform advances followers with "
-            "doStep; export the model as a Co-Simulation FMU"
+    steppable = ins.co_simulation or ins.model_exchange
+    if not steppable:
+        kind = (
+            "Scheduled Execution only (no <CoSimulation> or <ModelExchange>)"
+            if ins.scheduled_execution
+            else "of no FMI interface (no <CoSimulation>, <ModelExchange> or <ScheduledExecution>)"
         )
-    if ins.co_simulation and not ins.binary_here:
+        out.append(
+            f"{name} is {kind}: bipform advances a follower with doStep (Co-Simulation) or "
+            "integrates it (Model Exchange); export the model as one of those"
+        )
+    if steppable and not ins.binary_here:
         has = ", ".join(ins.platforms) if ins.platforms else "no binaries at all"
         hint = (
             f"; it has C sources: build the binary with `fmpy compile {name}`"
@@ -426,12 +448,6 @@ def _general_problems(ins: FmuInspection) -> list[str]:
             out.append(
                 f"{name} has no real-valued {causality} variable ({role} needs at least one)"
             )
-        elif not any(v.is_scalar for v in real):
-            arrays = ", ".join(f"{v.name}[{'x'.join(map(str, v.shape))}]" for v in real)
-            out.append(
-                f"{name} has only array {causality} variables ({arrays}): the fmu mapping "
-                f"names scalar variables, one per {role} component"
-            )
     return out
 
 
@@ -440,7 +456,7 @@ def _general_problems(ins: FmuInspection) -> list[str]:
 
 def _fmu_label(f: Follower) -> str:
     assert f.fmu is not None
-    return f"follower {f.name}: FMU {Path(f.fmu.path).name}"
+    return f"follower {f.name}: {f.fmu.label}"
 
 
 def check_follower_fmu(follower: Follower, Ts: float | None = None) -> FmuInspection:
@@ -450,20 +466,168 @@ def check_follower_fmu(follower: Follower, Ts: float | None = None) -> FmuInspec
     mapping: each of ``fmu.inputs`` an existing scalar Real (FMI 3 Float64) variable of
     causality input, each of ``fmu.outputs`` / ``fmu.states`` one of causality output (or
     local) and not constant, each parameter a Real parameter. With ``Ts``, an FMU that declares
-    a fixed internal step must divide it. Returns the inspection.
+    a fixed internal step must divide it. Returns the inspection (for a plant system: the
+    first component's; :func:`check_follower_plant` returns all of them).
     """
+    return check_follower_plant(follower, Ts).inspections[0][1]
+
+
+@dataclass(frozen=True)
+class PlantInspection:
+    """A follower's FMU(s) checked: each component's inspection and the follower's u variables.
+
+    inspections : ((component name, or "" for a single FMU), inspection) in system order.
+    input_vars : the variables behind u[1..m], in order (their nominal and range scale the
+        identification experiments).
+    """
+
+    inspections: tuple[tuple[str, FmuInspection], ...]
+    input_vars: tuple[VariableInfo, ...]
+    input_labels: tuple[str, ...] = ()
+    output_labels: tuple[str, ...] = ()
+
+    @property
+    def can_get_set_state(self) -> bool:
+        return all(ins.can_get_set_state for _, ins in self.inspections)
+
+    @property
+    def generation_tool(self) -> str:
+        tools = dict.fromkeys(ins.generation_tool for _, ins in self.inspections)
+        return ", ".join(t for t in tools if t)
+
+
+def check_follower_plant(follower: Follower, Ts: float | None = None) -> PlantInspection:
+    """:func:`check_follower_fmu` for one FMU or every component of a plant system."""
     ref = follower.fmu
     if ref is None:
         raise ThirdPartyFmuError(f"follower {follower.name}: has no fmu mapping")
     label = _fmu_label(follower)
+    problems: list[str] = []
+    found: list[tuple[str, FmuInspection]] = []
+    if ref.system is None:
+        parts = [
+            ("", ref.path, ref.inputs, ref.outputs, ref.states, [k for k, _ in ref.parameters])
+        ]
+    else:
+        sysm = ref.system
+        parts = []
+        extra = [k for k, _ in ref.parameters]
+        for c in sysm.components:
+
+            def mine(ports: Sequence[Any], c: Any = c) -> list[str]:
+                return [p.variable for p in ports if p.component == c.name]
+
+            parts.append(
+                (
+                    c.name,
+                    c.path,
+                    mine(sysm.inputs)
+                    + [x.dst.variable for x in sysm.connections if x.dst.component == c.name],
+                    list(  # an output may feed y and connections: checked once
+                        dict.fromkeys(
+                            mine(sysm.outputs)
+                            + [
+                                x.src.variable
+                                for x in sysm.connections
+                                if x.src.component == c.name
+                            ]
+                        )
+                    ),
+                    mine(sysm.states),
+                    [k for k, _ in c.parameters]
+                    + [k.split(".", 1)[1] for k in extra if k.split(".", 1)[0] == c.name],
+                )
+            )
+    for comp, fpath, ins_, outs, states, params in parts:
+        try:
+            ins = inspect_fmu(fpath)
+        except ThirdPartyFmuError as exc:
+            raise ThirdPartyFmuError(f"follower {follower.name}: {exc}") from None
+        found.append((comp, ins))
+        where = f"component {comp}: " if comp else ""
+        problems += [where + p for p in _mapping_problems(ins, ins_, outs, states, params, Ts)]
+    if problems:
+        raise ThirdPartyFmuError(f"{label} cannot be used: " + "; ".join(problems))
+    by_comp = dict(found)
+
+    def values(names: Sequence[str], ports: Sequence[Any] | None):
+        pairs = (
+            [("", v) for v in names]
+            if ports is None
+            else [(p.component, p.variable) for p in ports]
+        )
+        out_vars: list[VariableInfo] = []
+        labels: list[str] = []
+        for (comp, nm), shown in zip(pairs, names, strict=True):
+            v, labs = _resolve(by_comp[comp], nm)
+            assert v is not None  # checked above
+            out_vars += [v] * len(labs)
+            labels += [shown + lab[len(nm) :] for lab in labs]
+        return out_vars, labels
+
+    sysm = ref.system
+    input_vars, in_labels = values(ref.inputs, None if sysm is None else sysm.inputs)
+    _, out_labels = values(ref.outputs, None if sysm is None else sysm.outputs)
+    p = int(np.asarray(follower.delta).size)
+    count = []
+    if len(out_labels) != p:
+        count.append(
+            f"fmu.outputs maps {len(out_labels)} values ({', '.join(out_labels)}), the "
+            f"formation has p = {p} outputs"
+        )
+    if ref.u_op is not None and len(ref.u_op) != len(in_labels):
+        count.append(
+            f"fmu.u_op has {len(ref.u_op)} values, fmu.inputs maps {len(in_labels)} "
+            f"({', '.join(in_labels)})"
+        )
+    if count:
+        raise ThirdPartyFmuError(f"{label} cannot be used: " + "; ".join(count))
+    return PlantInspection(
+        inspections=tuple(found),
+        input_vars=tuple(input_vars),
+        input_labels=tuple(in_labels),
+        output_labels=tuple(out_labels),
+    )
+
+
+def _resolve(ins: FmuInspection, name: str) -> tuple[VariableInfo | None, list[str]]:
+    """The variable behind a mapped name and one label per value it carries.
+
+    ``name``: a variable (an FMI 3 array: all its values, ``name[1]``, ``name[2]``, ...), or
+    an element ``u[i]`` / ``u[i,j]`` (1-based) of an FMI 3 array variable ``u``.
+    """
+    v = ins.variable(name)
+    if v is not None:
+        if v.is_scalar:
+            return v, [name]
+        size = int(np.prod(v.shape))
+        return v, [f"{name}[{i}]" for i in range(1, max(size, 0) + 1)]
+    if not ins.fmi_version.startswith("3") or not name.endswith("]") or "[" not in name:
+        return None, []
+    base, _, idx = name[:-1].rpartition("[")
+    v = ins.variable(base)
     try:
-        ins = inspect_fmu(ref.path)
-    except ThirdPartyFmuError as exc:
-        raise ThirdPartyFmuError(f"follower {follower.name}: {exc}") from None
-    fname = Path(ref.path).name
+        ix = [int(t) for t in idx.split(",")]
+    except ValueError:
+        return None, []
+    if v is None or len(ix) != len(v.shape) or any(not 1 <= i <= n for i, n in zip(ix, v.shape)):
+        return None, []
+    return v, [name]
+
+
+def _mapping_problems(
+    ins: FmuInspection,
+    inputs: Sequence[str],
+    outputs: Sequence[str],
+    states: Sequence[str],
+    parameters: Sequence[str],
+    Ts: float | None,
+) -> list[str]:
+    """Every problem of mapping these variables of one FMU (interface problems included)."""
+    fname = Path(ins.path).name
     problems = list(_general_problems(ins))
-    if ins.co_simulation:
-        problems = [p for p in problems if "real-valued" not in p and "only array" not in p]
+    if ins.co_simulation or ins.model_exchange:
+        problems = [p for p in problems if "real-valued" not in p]
 
         def check(names: Sequence[str], key: str, causalities: tuple[str, ...]) -> None:
             seen = set()
@@ -473,7 +637,7 @@ def check_follower_fmu(follower: Follower, Ts: float | None = None) -> FmuInspec
                     problems.append(f"fmu.{key}: {nm!r} is mapped twice")
                     continue
                 seen.add(nm)
-                v = ins.variable(nm)
+                v, _ = _resolve(ins, nm)
                 if v is None:
                     problems.append(
                         f"fmu.{key}: {fname} has no variable {nm!r} "
@@ -491,10 +655,10 @@ def check_follower_fmu(follower: Follower, Ts: float | None = None) -> FmuInspec
                         f"fmu.{key}: variable {nm!r} of {fname} is {v.type}, expected "
                         f"Real (FMI 3: Float64): bipform exchanges u and y as real values"
                     )
-                elif not v.is_scalar:
+                elif v.name == nm and not v.is_scalar and any(d < 0 for d in v.shape):
                     problems.append(
-                        f"fmu.{key}: variable {nm!r} of {fname} is an array "
-                        f"{list(v.shape)}; map scalar variables"
+                        f"fmu.{key}: array {nm!r} of {fname} has dimensions {list(v.shape)} "
+                        "that cannot be resolved (a structural parameter without a start value)"
                     )
                 if key != "inputs" and key != "parameters" and v.variability == "constant":
                     problems.append(
@@ -502,10 +666,10 @@ def check_follower_fmu(follower: Follower, Ts: float | None = None) -> FmuInspec
                         "cannot respond to the input"
                     )
 
-        check(ref.inputs, "inputs", ("input",))
-        check(ref.outputs, "outputs", ("output", "local"))
-        check(ref.states, "states", ("output", "local"))
-        check([k for k, _ in ref.parameters], "parameters", ("parameter", "input"))
+        check(inputs, "inputs", ("input",))
+        check(outputs, "outputs", ("output", "local"))
+        check(states, "states", ("output", "local"))
+        check(parameters, "parameters", ("parameter", "input"))
         if Ts is not None and ins.fixed_step:
             ratio = Ts / ins.fixed_step
             if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
@@ -513,12 +677,65 @@ def check_follower_fmu(follower: Follower, Ts: float | None = None) -> FmuInspec
                     f"{fname} declares a fixed internal step {ins.fixed_step:g} s "
                     f"that does not divide Ts = {Ts:g} s"
                 )
-    if problems:
-        raise ThirdPartyFmuError(f"{label} cannot be used: " + "; ".join(problems))
-    return ins
+    return problems
 
 
 # ---------------------------------------------------------------------------- experiments
+
+
+#: what to change when identification diverges (the FMU's outputs blow up or the fit fails)
+_DIVERGE_HINT = (
+    "the plant is unstable or its integration is (a stiff model integrated explicitly at "
+    "Ts = {Ts:g} s) -- use a smaller Ts (run.Ts) or fewer steps (fmu.identify_steps), "
+    "another operating point (fmu.u_op, at an equilibrium), or other FMU parameters "
+    "(fmu.parameters)"
+)
+
+
+def follower_plant(follower: Follower, Ts: float, *, states: bool = True) -> FmuPlant | SystemPlant:
+    """The lock-step plant of a third-party follower: its FMU, or its plant system.
+
+    ``states``: also read the mapped states (law (16)); not set up yet.
+    """
+    from .system import PlantSystem, SystemPlant
+
+    ref = follower.fmu
+    if ref is None:
+        raise ThirdPartyFmuError(f"follower {follower.name}: has no fmu mapping")
+    if ref.system is not None:
+        sysm = ref.system
+        if not states and sysm.states:
+            sysm = PlantSystem(
+                components=sysm.components,
+                connections=sysm.connections,
+                inputs=sysm.inputs,
+                outputs=sysm.outputs,
+            )
+        return SystemPlant(sysm, follower.name, Ts=Ts, start_values=dict(ref.parameters))
+    return _fmu_plant_class(ref.path)(
+        ref.path,
+        follower.name,
+        inputs=list(ref.inputs),
+        outputs=list(ref.outputs),
+        states=list(ref.states) if states else [],
+        Ts=Ts,
+        start_values=dict(ref.parameters),
+        has_feedthrough=True,
+    )
+
+
+def _fmu_plant_class(path: str | Path) -> type[FmuPlant]:
+    """FmuPlant for a Co-Simulation FMU, MePlant (fmpy's CVode) for a Model Exchange-only one."""
+    import fmpy
+
+    from .fmu import FmuPlant
+    from .me import MePlant
+
+    try:
+        md = fmpy.read_model_description(str(path), validate=False)
+    except Exception:  # noqa: BLE001 - FmuPlant reports an unreadable FMU by name
+        return FmuPlant
+    return MePlant if md.coSimulation is None and md.modelExchange is not None else FmuPlant
 
 
 class _Rig:
@@ -533,26 +750,14 @@ class _Rig:
         self.Ts = Ts
         self.use_state = use_state
         assert follower.fmu is not None
-        self.p = len(follower.fmu.outputs)
-        self.plant: FmuPlant | None = None
+        self.p = int(np.asarray(follower.delta).size)
+        self.plant: FmuPlant | SystemPlant | None = None
         self.state: Any = None
         self.note = ""
         self.experiments = 0
 
-    def _new_plant(self) -> FmuPlant:
-        from .fmu import FmuPlant
-
-        ref = self.f.fmu
-        assert ref is not None
-        p = FmuPlant(
-            ref.path,
-            self.f.name,
-            inputs=list(ref.inputs),
-            outputs=list(ref.outputs),
-            Ts=self.Ts,
-            start_values=dict(ref.parameters),
-            has_feedthrough=True,
-        )
+    def _new_plant(self) -> FmuPlant | SystemPlant:
+        p = follower_plant(self.f, self.Ts, states=False)
         p.setup()
         return p
 
@@ -576,6 +781,12 @@ class _Rig:
                 p.set_inputs(U[k])
                 Y[k] = p.get_outputs()
                 p.do_step(k)
+        except PlantValueError as exc:
+            raise IdentificationError(
+                f"{_fmu_label(self.f)}: identification diverged: experiment '{label}': "
+                f"{exc.variable!r} = {exc.value!r} at step {exc.step} "
+                f"(t = {(exc.step or 0) * self.Ts:g} s); {_DIVERGE_HINT.format(Ts=self.Ts)}"
+            ) from None
         except ParticipantError as exc:
             raise ParticipantError(
                 f"{_fmu_label(self.f)}: identification experiment '{label}' failed: {exc}",
@@ -607,15 +818,13 @@ class _Rig:
 
 
 def _input_scales(
-    ins: FmuInspection, inputs: Sequence[str], u_op: np.ndarray
+    variables: Sequence[VariableInfo], u_op: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(pulse amplitudes a_j, validation amplitudes v_j) from each input's nominal and range."""
-    a = np.empty(len(inputs))
-    v = np.empty(len(inputs))
-    for j, nm in enumerate(inputs):
-        var = ins.variable(nm)
-        if var is None:  # check_follower_fmu refused it already
-            raise IdentificationError(f"input {nm!r}: no such variable")
+    a = np.empty(len(variables))
+    v = np.empty(len(variables))
+    for j, var in enumerate(variables):
+        nm = var.name
         scale = 1.0
         if var.nominal not in (None, ""):
             try:
@@ -647,7 +856,9 @@ def _validation_input(K: int, u_op: np.ndarray, amp: np.ndarray, seed: int) -> n
     return u_op[None, :] + np.repeat(levels, hold, axis=0)[:K] * amp[None, :]
 
 
-def _run_all(rig: _Rig, K: int, u_op: np.ndarray, a: np.ndarray, U_val: np.ndarray):
+def _run_all(
+    rig: _Rig, K: int, u_op: np.ndarray, a: np.ndarray, U_val: np.ndarray, names: Sequence[str]
+):
     m = len(u_op)
     base_U = np.repeat(u_op[None, :], K, axis=0)
     base = rig.run(base_U, "free run at u_op")
@@ -657,23 +868,32 @@ def _run_all(rig: _Rig, K: int, u_op: np.ndarray, a: np.ndarray, U_val: np.ndarr
         for s in (1.0, -1.0):
             U = base_U.copy()
             U[0, j] += s * a[j]
-            pair.append(
-                rig.run(U, f"pulse {'+' if s > 0 else '-'}{a[j]:g} on {rig.f.fmu.inputs[j]}")
-            )
+            pair.append(rig.run(U, f"pulse {'+' if s > 0 else '-'}{a[j]:g} on {names[j]}"))
         pulses.append(pair)
     Y_val = rig.run(U_val, "validation")
     return base, pulses, Y_val
 
 
-def _report_base(follower: Follower, Ts: float, ins: FmuInspection) -> dict[str, Any]:
+def _report_base(follower: Follower, Ts: float, ins: PlantInspection) -> dict[str, Any]:
     from ...fmus.builder import fmu_sha256
 
     ref = follower.fmu
     assert ref is not None
+    out: dict[str, Any] = {}
+    if ref.system is not None:
+        out["components"] = {
+            c.name: {"fmu": c.path, "fmu_file": Path(c.path).name, "sha256": fmu_sha256(c.path)}
+            for c in ref.system.components
+        }
+    else:
+        out.update(fmu=str(ref.path), fmu_file=Path(ref.path).name, sha256=fmu_sha256(ref.path))
+    if any(i.model_exchange and not i.co_simulation for _, i in ins.inspections):
+        from .me import ME_RTOL, ME_SOLVER
+
+        # Model Exchange FMUs: integrated over each Ts by fmpy's solver (said in the log)
+        out["integrator"] = {"solver": ME_SOLVER, "relative_tolerance": ME_RTOL, "max_step": Ts}
     return {
-        "fmu": str(ref.path),
-        "fmu_file": Path(ref.path).name,
-        "sha256": fmu_sha256(ref.path),
+        **out,
         "generation_tool": ins.generation_tool,
         "Ts": float(Ts),
         "inputs": list(ref.inputs),
@@ -702,19 +922,20 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
     if ref is None:
         raise ThirdPartyFmuError(f"follower {follower.name}: has no fmu mapping to identify")
     label = _fmu_label(follower)
-    ins = check_follower_fmu(follower, Ts)
+    ins = check_follower_plant(follower, Ts)
     if ref.states:
         raise IdentificationError(
             f'{label}: fmu.states cannot be used with model = "identify": an identified '
             "model's state has no physical meaning; drop fmu.states and use law (50), or give "
             'the model (model = "given")'
         )
-    m, p, K = len(ref.inputs), len(ref.outputs), int(ref.identify_steps)
+    m, p, K = len(ins.input_labels), len(ins.output_labels), int(ref.identify_steps)
+    in_names, out_names = ins.input_labels, ins.output_labels
     if K < 8:
         raise IdentificationError(f"{label}: fmu.identify_steps = {K} is too short (>= 8)")
     u_op = np.zeros(m) if ref.u_op is None else np.asarray(ref.u_op, dtype=float)
     try:
-        a, v_amp = _input_scales(ins, ref.inputs, u_op)
+        a, v_amp = _input_scales(ins.input_vars, u_op)
     except IdentificationError as exc:
         raise IdentificationError(f"{label}: {exc}") from None
     U_val = _validation_input(K, u_op, v_amp, seed)
@@ -727,7 +948,7 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
     )
     rig = _Rig(follower, Ts, use_state)
     try:
-        base, pulses, Y_val = _run_all(rig, K, u_op, a, U_val)
+        base, pulses, Y_val = _run_all(rig, K, u_op, a, U_val, in_names)
         if rig.use_state:
             again = rig.run(np.repeat(u_op[None, :], K, axis=0), "free run at u_op (repeat)")
             tol = 1e-12 * max(1.0, float(np.max(np.abs(base))))
@@ -740,7 +961,7 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
                     "a fresh instance per experiment (restoring the saved FMU state did "
                     "not reproduce the free run)"
                 )
-                base, pulses, Y_val = _run_all(rig, K, u_op, a, U_val)
+                base, pulses, Y_val = _run_all(rig, K, u_op, a, U_val, in_names)
     finally:
         rig.close()
     restart = rig.note or restart
@@ -750,29 +971,46 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
     for j, (yp, ym) in enumerate(pulses):
         markov[:, :, j] = (yp - ym) / (2.0 * a[j])
         peak = np.maximum(peak, np.max(np.abs(np.concatenate([yp, ym])), axis=0))
-    for i, out in enumerate(ref.outputs):
+    for i, out in enumerate(out_names):
         resp = float(np.max(np.abs(markov[:, i, :])))
         floor = 1e3 * EPS * max(float(peak[i]), 1e-300) / float(np.min(a))
         if resp <= floor:
             raise IdentificationError(
-                f"{label}: output {out!r} does not depend on the inputs {list(ref.inputs)}: all "
+                f"{label}: output {out!r} does not depend on the inputs {list(in_names)}: all "
                 f"{K} Markov parameters (pulse responses) are ~0 (max {resp:.2g}); it is not "
                 f"controllable at Ts = {Ts:g} s -- map an output that responds to u"
             )
-    dead_inputs = [ref.inputs[j] for j in range(m) if float(np.max(np.abs(markov[:, :, j]))) == 0.0]
+    dead_inputs = [in_names[j] for j in range(m) if float(np.max(np.abs(markov[:, :, j]))) == 0.0]
     try:
-        A, B, C, D, info = identify_from_pulses(markov, order=ref.order)
+        A, B, C, D, info = identify_from_pulses(markov, order=ref.order, **_order_rtol(ins))
     except IdentificationError as exc:
         raise IdentificationError(f"{label}: {exc}") from None
+    except np.linalg.LinAlgError as exc:
+        peak_all = float(np.max(np.abs(np.concatenate([base, *[y for pr in pulses for y in pr]]))))
+        raise IdentificationError(
+            f"{label}: identification diverged: {exc} on pulse responses reaching "
+            f"{float(np.max(np.abs(markov))):.3g} (outputs up to {peak_all:.3g}) in {K} steps; "
+            + _DIVERGE_HINT.format(Ts=Ts)
+        ) from None
 
-    # x0: the model state that explains the free run at u_op (zero for a plant at rest)
-    base_U = np.repeat(u_op[None, :], K, axis=0)
-    x0 = estimate_initial_state(A, B, C, D, base_U, base)
-    free = simulate_lti(A, B, C, D, np.zeros_like(base_U), x0)
-    if float(np.linalg.norm(free)) <= 1e-9 * max(float(np.linalg.norm(Y_val)), 1e-300):
-        x0 = np.zeros(A.shape[0])
-    errs = fit_errors(A, B, C, D, U_val, Y_val, x0)
+    # the operating point: x0 and y_op explaining the free run at u_op (both zero for a plant
+    # at rest at zero); the model is in deviations u - u_op, y - y_op
+    try:
+        x0, y_op, free_res = estimate_operating_point(
+            A, C, base, None if ref.y_op is None else np.asarray(ref.y_op, dtype=float)
+        )
+        free = simulate_lti(A, B, C, D, np.zeros((K, m)), x0)
+        if float(np.linalg.norm(free)) <= 1e-9 * max(float(np.linalg.norm(Y_val)), 1e-300):
+            x0 = np.zeros(A.shape[0])
+        errs = fit_errors(A, B, C, D, U_val - u_op[None, :], Y_val - y_op[None, :], x0)
+    except np.linalg.LinAlgError as exc:
+        raise IdentificationError(
+            f"{label}: identification diverged: {exc} on outputs reaching "
+            f"{float(np.max(np.abs(np.concatenate([base, Y_val])))):.3g}; "
+            + _DIVERGE_HINT.format(Ts=Ts)
+        ) from None
     fit = float(np.max(errs))
+    drift = float(np.max(np.abs(base - base[0])))
     report = _report_base(follower, Ts, ins)
     report.update(
         model="identified",
@@ -783,13 +1021,16 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         markov_error=info.markov_error,
         identify_steps=K,
         u_op=[float(v) for v in u_op],
-        y_op=[float(v) for v in base[0]],
-        free_run_drift=float(np.max(np.abs(base - base[0]))),
+        y_op=[float(v) for v in y_op],
+        y_op_source="given" if ref.y_op is not None else "identified",
+        free_run_start=[float(v) for v in base[0]],
+        free_run_drift=drift,
+        free_run_residual=free_res,
         pulse_amplitude=[float(v) for v in a],
         validation_amplitude=[float(v) for v in v_amp],
         validation_seed=int(seed),
         fit_error=fit,
-        fit_error_per_output={o: float(e) for o, e in zip(ref.outputs, errs, strict=True)},
+        fit_error_per_output={o: float(e) for o, e in zip(out_names, errs, strict=True)},
         x0_estimated=bool(np.any(x0 != 0)),
         inputs_without_effect=dead_inputs,
         restart=restart,
@@ -797,13 +1038,27 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         elapsed_s=time.perf_counter() - t0,
     )
     if not math.isfinite(fit) or fit > ref.max_fit_error:
+        sv = info.hankel_sv
+        tail = f"{sv[info.order] / sv[0]:.2g}" if len(sv) > info.order and sv[0] > 0 else "0"
         raise IdentificationError(
-            f"{label}: the identified model (order {info.order}, {info.order_rule}) fits the "
-            f"validation run with a normalised RMS error of {fit:.3g} (worst output "
-            f"{ref.outputs[int(np.argmax(errs))]!r}) > fmu.max_fit_error = {ref.max_fit_error:g}; "
-            "the plant is too nonlinear over the validation range or needs another order "
-            "(fmu.order, fmu.u_op, fmu.identify_steps), or raise fmu.max_fit_error"
+            f"{label}: the identified model (order {info.order}, {info.order_rule}; next "
+            f"Hankel singular value {tail} of the first) fits the validation run with a "
+            f"normalised RMS error of {fit:.3g} (worst output "
+            f"{out_names[int(np.argmax(errs))]!r}) > fmu.max_fit_error = {ref.max_fit_error:g}. "
+            f"Found: operating point u_op = {_fmt(u_op)}, y_op = {_fmt(y_op)} "
+            f"({'given' if ref.y_op is not None else 'identified'}); the free run at u_op "
+            f"starts at {_fmt(base[0])} and drifts by {drift:.3g} (model residual "
+            f"{free_res:.2g}); the Markov-parameter error of the model is "
+            f"{info.markov_error:.2g}. The plant is nonlinear over the validation range "
+            f"(+- {_fmt(v_amp)} around u_op), or needs another order (fmu.order), "
+            "operating point (fmu.u_op, fmu.y_op) or experiment length (fmu.identify_steps); "
+            "or raise fmu.max_fit_error"
         )
+    ops: dict[str, Any] = {}
+    if np.any(u_op != 0):
+        ops["u_op"] = frozen_array(u_op)
+    if np.any(y_op != 0):
+        ops["y_op"] = frozen_array(y_op)
     return dataclasses.replace(
         follower,
         A=frozen_array(A),
@@ -812,7 +1067,21 @@ def identify_follower(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         D=frozen_array(D),
         x0=frozen_array(x0),
         fit=report,
+        **ops,
     )
+
+
+def _order_rtol(ins: PlantInspection) -> dict[str, float]:
+    """The automatic-order threshold: a Model Exchange FMU's pulses carry integration noise."""
+    if any(i.model_exchange and not i.co_simulation for _, i in ins.inspections):
+        from .me import ME_ORDER_RTOL
+
+        return {"rtol": ME_ORDER_RTOL}
+    return {}
+
+
+def _fmt(v: Any) -> str:
+    return "[" + ", ".join(f"{float(x):.4g}" for x in np.atleast_1d(v)) + "]"
 
 
 def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follower:
@@ -826,8 +1095,9 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
     if ref is None:
         raise ThirdPartyFmuError(f"follower {follower.name}: has no fmu mapping to check")
     label = _fmu_label(follower)
-    ins = check_follower_fmu(follower, Ts)
-    m, p, K = len(ref.inputs), len(ref.outputs), int(ref.identify_steps)
+    ins = check_follower_plant(follower, Ts)
+    m, p, K = len(ins.input_labels), len(ins.output_labels), int(ref.identify_steps)
+    out_names = ins.output_labels
     if follower.m != m or follower.p != p:
         raise IdentificationError(
             f"{label}: the given model has m = {follower.m} inputs and p = {follower.p} outputs, "
@@ -835,7 +1105,7 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         )
     u_op = np.zeros(m) if ref.u_op is None else np.asarray(ref.u_op, dtype=float)
     try:
-        _, v_amp = _input_scales(ins, ref.inputs, u_op)
+        _, v_amp = _input_scales(ins.input_vars, u_op)
     except IdentificationError as exc:
         raise IdentificationError(f"{label}: {exc}") from None
     U_val = _validation_input(K, u_op, v_amp, seed)
@@ -844,7 +1114,15 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         Y_val = rig.run(U_val, "validation of the given model")
     finally:
         rig.close()
-    errs = fit_errors(follower.A, follower.B, follower.C, follower.D, U_val, Y_val, follower.x0)
+    errs = fit_errors(
+        follower.A,
+        follower.B,
+        follower.C,
+        follower.D,
+        U_val - follower.u_offset[None, :],
+        Y_val - follower.y_offset[None, :],
+        follower.x0,
+    )
     fit = float(np.max(errs))
     report = _report_base(follower, Ts, ins)
     report.update(
@@ -852,17 +1130,18 @@ def check_given_model(follower: Follower, Ts: float, *, seed: int = 0) -> Follow
         order=follower.n,
         identify_steps=K,
         u_op=[float(v) for v in u_op],
+        y_op=[float(v) for v in follower.y_offset],
         validation_amplitude=[float(v) for v in v_amp],
         validation_seed=int(seed),
         fit_error=fit,
-        fit_error_per_output={o: float(e) for o, e in zip(ref.outputs, errs, strict=True)},
+        fit_error_per_output={o: float(e) for o, e in zip(out_names, errs, strict=True)},
         experiments=1,
         elapsed_s=time.perf_counter() - t0,
     )
     if not math.isfinite(fit) or fit > ref.max_fit_error:
         raise IdentificationError(
             f"{label}: the given model does not match the FMU: normalised RMS error {fit:.3g} on "
-            f"the validation run (worst output {ref.outputs[int(np.argmax(errs))]!r}) > "
+            f"the validation run (worst output {out_names[int(np.argmax(errs))]!r}) > "
             f"fmu.max_fit_error = {ref.max_fit_error:g}; fix A, B, C, D, x0 or use "
             'model = "identify"'
         )
@@ -909,6 +1188,8 @@ def identification_metadata(scenario: Scenario) -> dict[str, str]:
                     "D": f.D.tolist(),
                     "x0": f.x0.tolist(),
                     "fit": f.fit,
+                    **({"u_op": f.u_op.tolist()} if f.u_op is not None else {}),
+                    **({"y_op": f.y_op.tolist()} if f.y_op is not None else {}),
                 },
                 sort_keys=True,
             )
@@ -921,14 +1202,18 @@ def apply_identification(scenario: Scenario, metadata: dict[str, str]) -> Scenar
     for f in scenario.followers:
         if f.name in metadata and f.needs_model:
             d = json.loads(metadata[f.name])
+            D = frozen_array(d["D"], 2)
+            n = len(d["A"])  # n = 0 (a static plant): B (0, m), C (p, 0) from D's shape
             f = dataclasses.replace(
                 f,
-                A=frozen_array(d["A"], 2),
-                B=frozen_array(d["B"], 2),
-                C=frozen_array(d["C"], 2),
-                D=frozen_array(d["D"], 2),
+                A=frozen_array(np.reshape(d["A"], (n, n)), 2),
+                B=frozen_array(np.reshape(d["B"], (n, D.shape[1])), 2),
+                C=frozen_array(np.reshape(d["C"], (D.shape[0], n)), 2),
+                D=D,
                 x0=frozen_array(d["x0"]),
                 fit=d.get("fit"),
+                u_op=frozen_array(d["u_op"]) if "u_op" in d else None,
+                y_op=frozen_array(d["y_op"]) if "y_op" in d else None,
             )
         out.append(f)
     return dataclasses.replace(scenario, followers=tuple(out))
