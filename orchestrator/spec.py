@@ -79,6 +79,7 @@ _FOLLOWER = {
     "xhat0",
     "eta0",
     "fmu",
+    "plant",
 }
 _GRAPH = {"links", "laplacian", "pinned", "pin_signs", "on_timeout", "link_timeout", "link_policy"}
 _LINK_POLICY = {"from", "to", "on_timeout", "timeout"}
@@ -531,9 +532,32 @@ def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
     )
 
 
+def _plant_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
+    """``plant = { ssp = "x.ssp", inputs, outputs, ... }``: a follower's plant from an SSP
+    (:mod:`bipform.orchestrator.ssp.loader`), checked like the ``fmu`` table it maps to."""
+    from .ssp.loader import PLANT_KEYS, plant_fmu_table
+    from .ssp.parser import SspError
+
+    cx.table(obj, path, PLANT_KEYS, {"ssp", "inputs", "outputs"})
+    spath = obj["ssp"]
+    if not isinstance(spath, str) or not spath:
+        raise cx.fail(f"{path}.ssp", f"expected the .ssp file path, got {_kind(spath)}")
+    if cx.base is not None and not Path(spath).is_absolute():
+        spath = str((cx.base / spath).resolve())
+    try:
+        table = plant_fmu_table(spath, obj, where=path)
+    except SspError as exc:
+        raise cx.fail(f"{path}.ssp", str(exc)) from None
+    return _fmu_ref(cx, table, path, p)
+
+
 def _follower(cx: _Ctx, ft: Any, path: str, idx: int, h: int, p: int, names: set[str]) -> Follower:
     cx.table(ft, path, _FOLLOWER, {"delta"})
+    if "fmu" in ft and "plant" in ft:
+        raise cx.fail(f"{path}.plant", "give either fmu or plant, not both")
     fmu = _fmu_ref(cx, ft["fmu"], f"{path}.fmu", p) if "fmu" in ft else None
+    if "plant" in ft:
+        fmu = _plant_ref(cx, ft["plant"], f"{path}.plant", p)
     if fmu is not None and fmu.model == "identify":
         for key in ("A", "B", "C", "D", "x0", "K1", "Gamma"):
             if key in ft:

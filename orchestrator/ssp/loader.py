@@ -1,0 +1,305 @@
+"""A follower's plant from an SSP: ``plant = { ssp = "vehicle.ssp", inputs = [...], outputs = [...] }``.
+
+The scenario maps the SSD's system connectors (or a component's connectors written
+``Component.connector``) to u_i (``inputs``), y_i (``outputs``) and optionally x_i
+(``states``). The loader follows each mapped connector through the system's connections to
+the FMU component it reaches and turns the SSP into the same third-party mapping a
+``fmu = { path, inputs, outputs, states, parameters }`` table gives
+(:mod:`~bipform.orchestrator.plants.thirdparty`): the component's FMU is extracted from the
+archive into the FMU cache (content-addressed, ``$BIPFORM_FMU_CACHE/ssp/``), its parameter
+bindings (inline ``ssv:ParameterSet`` and ``.ssv`` files, in document order) become its start
+values, and the plant table's own ``parameters`` are applied after them. Components no mapped
+connector reaches are not used (so one follower can be taken out of a whole exported system).
+
+Supported here: one FMU component (Co-Simulation, FMI 2 or 3) per follower, Real connectors,
+identity connections (no transformation, or ``ssc:LinearTransformation`` factor 1 offset 0),
+equal units (or ``suppressUnitConversion="true"``), Real parameter values. Everything else is
+refused with an :class:`~bipform.orchestrator.ssp.parser.SspError` naming the file, the
+element and what is supported.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import zipfile
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .parser import (
+    FMU_TYPE,
+    SspComponent,
+    SspConnection,
+    SspConnector,
+    SspDocument,
+    SspError,
+    read_ssp,
+)
+
+__all__ = ["PlantMapping", "resolve_mapping", "plant_fmu_table", "PLANT_KEYS", "extract_fmu"]
+
+#: the keys of a scenario's ``plant = {...}`` table
+PLANT_KEYS = {
+    "ssp",
+    "inputs",
+    "outputs",
+    "states",
+    "parameters",
+    "model",
+    "order",
+    "u_op",
+    "max_fit_error",
+    "identify_steps",
+}
+_SUPPORTED_IMPL = ("any", "CoSimulation")
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A mapped connector resolved to a component connector (and the connection used)."""
+
+    mapped: str
+    component: SspComponent
+    connector: SspConnector
+    connection: SspConnection | None
+
+
+@dataclass(frozen=True)
+class PlantMapping:
+    """A follower's mapping resolved in an SSP: the components and connectors it uses."""
+
+    doc: SspDocument
+    inputs: tuple[Endpoint, ...]
+    outputs: tuple[Endpoint, ...]
+    states: tuple[Endpoint, ...]
+
+    @property
+    def components(self) -> tuple[SspComponent, ...]:
+        seen: dict[str, SspComponent] = {}
+        for e in self.inputs + self.outputs + self.states:
+            seen.setdefault(e.component.name, e.component)
+        return tuple(seen.values())
+
+
+def _check_component(doc: SspDocument, comp: SspComponent) -> None:
+    el = f"Component {comp.name!r}"
+    if comp.type != FMU_TYPE:
+        raise SspError(
+            f"{doc.where(el, comp.line)}: type={comp.type!r} cannot be run (supported: FMU "
+            f"components, type={FMU_TYPE!r})"
+        )
+    if comp.implementation not in _SUPPORTED_IMPL:
+        raise SspError(
+            f"{doc.where(el, comp.line)}: implementation={comp.implementation!r} (supported: "
+            "CoSimulation or any, run as Co-Simulation)"
+        )
+    src = comp.source[2:] if comp.source.startswith("./") else comp.source
+    if src not in doc.members:
+        raise SspError(
+            f"{doc.where(el, comp.line)}: source={comp.source!r} is not in the archive "
+            "(supported: FMUs inside the .ssp, e.g. resources/x.fmu)"
+        )
+    if comp.mappings:
+        raise SspError(
+            f"{doc.where(el, comp.line)}: ssd:ParameterMapping is not supported (supported: "
+            "ParameterValues, inline ssv:ParameterSet or an .ssv source)"
+        )
+    for p in comp.parameters:
+        if p.type != "Real":
+            raise SspError(
+                f"{doc.where(el, comp.line)}: parameter {p.name!r} is ssv:{p.type} (supported: "
+                "ssv:Real parameter values)"
+            )
+
+
+def _check_connection(doc: SspDocument, conn: SspConnection, a: SspConnector, b: SspConnector):
+    el = conn.label()
+    if conn.transformation and conn.transformation != "LinearTransformation":
+        raise SspError(
+            f"{doc.path}: {el}: ssc:{conn.transformation} is not supported (supported: "
+            "ssc:LinearTransformation)"
+        )
+    if conn.factor != 1.0 or conn.offset != 0.0:
+        raise SspError(
+            f"{doc.path}: {el}: ssc:LinearTransformation factor={conn.factor!r} "
+            f"offset={conn.offset!r} on a single-FMU plant (supported here: factor 1, offset 0; "
+            "scale u or y in the FMU or the scenario instead)"
+        )
+    if not conn.suppress_unit_conversion and a.unit and b.unit and a.unit != b.unit:
+        raise SspError(
+            f"{doc.path}: {el}: unit conversion {a.unit!r} -> {b.unit!r} is not supported "
+            '(supported: equal units, or suppressUnitConversion="true")'
+        )
+    for c in (a, b):
+        if c.type != "Real":
+            raise SspError(
+                f"{doc.path}: {el}: connector {c.name!r} is ssc:{c.type} (supported: ssc:Real)"
+            )
+
+
+def _resolve(doc: SspDocument, name: str, role: str) -> Endpoint:
+    """Follow one mapped connector (``role``: input / output) to a component connector."""
+    system = doc.system
+    sc = system.connector(name)
+    if sc is None:
+        comp_name, dot, conn_name = name.partition(".")
+        comp = system.component(comp_name) if dot else None
+        cc = comp.connector(conn_name) if comp is not None else None
+        if comp is None or cc is None:
+            known = ", ".join(c.name for c in system.connectors) or "none"
+            raise SspError(
+                f"{doc.where(f'System {system.name!r}')}: no system connector {name!r} "
+                f"(system connectors: {known}; or write Component.connector)"
+            )
+        if cc.kind not in (role, "inout"):
+            raise SspError(
+                f"{doc.where(f'Component {comp.name!r} Connector {cc.name!r}', cc.line)}: "
+                f"kind={cc.kind!r}, mapped as an {role} (supported: kind={role!r})"
+            )
+        _check_component(doc, comp)
+        return Endpoint(name, comp, cc, None)
+    if sc.kind not in (role, "inout"):
+        raise SspError(
+            f"{doc.where(f'System Connector {name!r}', sc.line)}: kind={sc.kind!r}, mapped as an "
+            f"{role} (supported: kind={role!r})"
+        )
+    found = []
+    for conn in system.connections:
+        for here, other in (
+            ((conn.start_element, conn.start_connector), (conn.end_element, conn.end_connector)),
+            ((conn.end_element, conn.end_connector), (conn.start_element, conn.start_connector)),
+        ):
+            if here == (None, name):
+                found.append((conn, other))
+    if not found:
+        raise SspError(
+            f"{doc.where(f'System Connector {name!r}', sc.line)}: no ssd:Connection connects it "
+            "to a component"
+        )
+    if len(found) > 1:
+        others = ", ".join(f"{e}.{c}" if e else c for _, (e, c) in found)
+        raise SspError(
+            f"{doc.where(f'System Connector {name!r}', sc.line)}: connected to {others} "
+            "(supported: one connection per mapped connector, to one FMU component)"
+        )
+    conn, (elem, cname) = found[0]
+    if elem is None:
+        raise SspError(
+            f"{doc.path}: {conn.label()}: connects two system connectors (supported: system "
+            "connector <-> FMU component connector)"
+        )
+    comp = system.component(elem)
+    if comp is None:
+        kind = (
+            "a nested ssd:System"
+            if elem in system.subsystems
+            else "an ssd:SignalDictionaryReference"
+            if elem in system.signal_dictionaries
+            else "no element of the system"
+        )
+        raise SspError(
+            f"{doc.path}: {conn.label()}: {elem!r} is {kind} (supported: FMU components of the "
+            "top-level system)"
+        )
+    _check_component(doc, comp)
+    cc = comp.connector(cname)
+    if cc is None:
+        raise SspError(
+            f"{doc.path}: {conn.label()}: component {elem!r} has no connector {cname!r}"
+        )
+    if cc.kind not in (role, "inout"):
+        raise SspError(
+            f"{doc.path}: {conn.label()}: {elem}.{cname} has kind={cc.kind!r}, but {name!r} is "
+            f"mapped as an {role} (supported: a system {role} connected to a component {role})"
+        )
+    _check_connection(doc, conn, sc, cc)
+    return Endpoint(name, comp, cc, conn)
+
+
+def resolve_mapping(
+    doc: SspDocument,
+    inputs: tuple[str, ...],
+    outputs: tuple[str, ...],
+    states: tuple[str, ...] = (),
+) -> PlantMapping:
+    """Resolve a follower's mapped connectors in ``doc`` (see the module docstring)."""
+    m = PlantMapping(
+        doc=doc,
+        inputs=tuple(_resolve(doc, n, "input") for n in inputs),
+        outputs=tuple(_resolve(doc, n, "output") for n in outputs),
+        states=tuple(_resolve(doc, n, "output") for n in states),
+    )
+    comps = m.components
+    if len(comps) > 1:
+        names = ", ".join(c.name for c in comps)
+        raise SspError(
+            f"{doc.where(f'System {doc.system.name!r}')}: the mapped connectors reach "
+            f"{len(comps)} components ({names}) (supported: one FMU component per follower; "
+            "a plant of several FMUs needs the plant system model)"
+        )
+    return m
+
+
+def extract_fmu(doc: SspDocument, comp: SspComponent, cache: Path | None = None) -> Path:
+    """The component's FMU extracted into the FMU cache (content-addressed by the archive)."""
+    from ...fmus.builder import default_cache_dir, fmu_sha256
+
+    key = fmu_sha256(doc.path)[:24]
+    base = (cache or default_cache_dir()) / "ssp" / key
+    src = comp.source[2:] if comp.source.startswith("./") else comp.source
+    safe = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in comp.name)
+    out = base / f"{safe}.fmu"
+    if out.is_file():
+        return out
+    base.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(doc.path) as zf:
+        data = zf.read(src)
+    part = out.with_name(f"{out.name}.{os.getpid()}.part")
+    part.write_bytes(data)
+    part.replace(out)
+    return out
+
+
+def _names(table: Mapping, key: str, where: str) -> tuple[str, ...]:
+    raw = table.get(key, [])
+    if not isinstance(raw, list) or not all(isinstance(v, str) and v for v in raw):
+        raise SspError(f"{where}.{key}: expected a list of connector names, got {raw!r}")
+    return tuple(raw)
+
+
+def plant_fmu_table(ssp: str | Path, table: Mapping[str, Any], *, where: str) -> dict[str, Any]:
+    """A scenario's ``plant = { ssp = ... }`` table as the equivalent ``fmu = {...}`` table.
+
+    ``ssp``: the archive's path (already resolved against the scenario's folder);
+    ``where``: the table's path in the scenario (for messages). The returned table has
+    ``path`` (the extracted FMU), ``inputs`` / ``outputs`` / ``states`` (the FMU's
+    variables) and ``parameters`` (the SSP's bindings, then the table's own), plus the
+    table's model keys (``model``, ``order``, ...) unchanged.
+    """
+    doc = read_ssp(ssp)
+    mp = resolve_mapping(
+        doc,
+        _names(table, "inputs", where),
+        _names(table, "outputs", where),
+        _names(table, "states", where),
+    )
+    if not mp.components:
+        raise SspError(f"{where}: no connector mapped (inputs and outputs are empty)")
+    comp = mp.components[0]
+    params: dict[str, Any] = {p.name: float(p.value) for p in comp.parameters}
+    own = table.get("parameters", {})
+    if isinstance(own, Mapping):
+        params.update(own)
+    out: dict[str, Any] = {
+        k: v for k, v in table.items() if k not in ("ssp", "inputs", "outputs", "states")
+    }
+    out.update(
+        path=str(extract_fmu(doc, comp)),
+        inputs=[e.connector.name for e in mp.inputs],
+        outputs=[e.connector.name for e in mp.outputs],
+        states=[e.connector.name for e in mp.states],
+        parameters=params,
+    )
+    return out
