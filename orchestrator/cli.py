@@ -260,6 +260,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     ph.add_argument("rest", nargs=argparse.REMAINDER)
 
+    sp = sub.add_parser("ssp", help="SSP tools (export the plants, check an .ssp)")
+    sps = sp.add_subparsers(dest="ssp_command", metavar="ACTION")
+    sps.add_parser("export", help="write the scenario's plants as an SSP 1.0 archive", add_help=False)
+    sps.add_parser("check", help="read and validate an .ssp, list what it holds", add_help=False)
     v = sub.add_parser("verify", help="verify a recorded MCAP log", add_help=False)
     v.add_argument("rest", nargs=argparse.REMAINDER)
     pl = sub.add_parser("plot", help="plot a recorded MCAP log (paper's Figs 4-7)", add_help=False)
@@ -287,6 +291,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("verify", "bipform.orchestrator.log.verify:verify_main"),
         ("plot", "bipform.orchestrator.log.plot:plot_main"),
         ("fmus inspect", "bipform.orchestrator.plants.thirdparty:inspect_main"),
+        ("ssp export", "bipform.orchestrator.ssp.writer:export_main"),
+        ("ssp check", "bipform.orchestrator.ssp.parser:check_main"),
     ):
         words = name.split()
         args0 = argv[1:] if argv[:1] == ["--debug"] else argv
@@ -341,6 +347,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         if args.fmus_command == "build":
             return _fmus_build(args)
         raise UsageError("bipform fmus: expected the action 'build' or 'inspect'")
+    if args.command == "ssp":
+        raise UsageError("bipform ssp: expected the action 'export' or 'check'")
     if args.command == "run":
         return _run(args)
     if args.command == "demo":

@@ -1,0 +1,537 @@
+"""SSP export and import: schema-valid archives that libcosim and fmpy load, bit-identical runs."""
+
+from __future__ import annotations
+
+import shutil
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bipform.orchestrator.master import build_plants, run
+from bipform.orchestrator.spec import SpecError, load_scenario, loads_scenario
+from bipform.orchestrator.ssp.parser import SspError, read_ssp, schema_dir
+from bipform.orchestrator.ssp.writer import VARIANT_SSD, export_ssp
+
+pytestmark = [
+    pytest.mark.fmu,
+    pytest.mark.skipif(
+        shutil.which("cc") is None and shutil.which("gcc") is None, reason="needs a C compiler"
+    ),
+]
+
+ROOT = Path(__file__).resolve().parent.parent
+SPECS = ROOT / "specs"
+NS = {
+    "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
+    "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
+    "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
+}
+
+
+class Recorder:
+    def __init__(self):
+        self.records = []
+        self.result = None
+
+    def start(self, info):
+        self.info = info
+
+    def step_complete(self, k, rec):
+        assert k == len(self.records)
+        self.records.append(rec)
+
+    def finish(self, result):
+        self.result = result
+
+
+def stacked(records, key):
+    return np.array([np.concatenate(getattr(r, key)) for r in records])
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory, paper):
+    out = tmp_path_factory.mktemp("ssp") / "plants.ssp"
+    path, comps = export_ssp(paper, out, fmi_version=2)
+    return path, comps
+
+
+def _xsd(name):
+    from lxml import etree
+
+    return etree.XMLSchema(file=str(schema_dir() / name))
+
+
+def _import_text(comps, ssp_name: str, *, text: str | None = None) -> str:
+    """The paper example with every follower's plant taken from the exported SSP."""
+    text = text or (SPECS / "paper_example.toml").read_text()
+    for c in comps[1:]:
+        line = f'name = "{c.name}"'
+        assert line in text
+        q = lambda names: "[" + ", ".join(f'"{s}"' for s, _ in names) + "]"  # noqa: E731
+        plant = (
+            f'plant = {{ ssp = "{ssp_name}", inputs = {q(c.inputs)}, outputs = {q(c.outputs)}, '
+            f'states = {q(c.states)}, model = "given" }}'
+        )
+        text = text.replace(line, line + "\n" + plant, 1)
+    return text
+
+
+# ---------------------------------------------------------------------------------- export
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_export_is_schema_valid_and_fmpy_reads_it(paper, tmp_path, fmi):
+    from fmpy.ssp.ssd import read_ssd
+    from lxml import etree
+
+    path, comps = export_ssp(paper, tmp_path / "plants.ssp", fmi_version=fmi)
+    names = ["leader", *(f.name for f in paper.followers)]
+    with zipfile.ZipFile(path) as zf:
+        members = set(zf.namelist())
+        assert {f"resources/{n}.fmu" for n in names} <= members
+        ssd_schema = _xsd("SystemStructureDescription.xsd")
+        ssv_schema = _xsd("SystemStructureParameterValues.xsd")
+        for member in ("SystemStructure.ssd", VARIANT_SSD):
+            root = etree.fromstring(zf.read(member))
+            assert ssd_schema.validate(root), (member, ssd_schema.error_log)
+            sets = root.findall(".//ssv:ParameterSet", namespaces=NS)
+            assert len(sets) == len(names)
+            for ps in sets:
+                assert ssv_schema.validate(ps), ssv_schema.error_log
+        variant = etree.fromstring(zf.read(VARIANT_SSD))
+        assert variant.find("ssd:System/ssd:Connections", namespaces=NS) is None
+    ssd = read_ssd(str(path), validate=True)  # fmpy's own reader and schema check
+    assert [e.name for e in ssd.system.elements] == names
+    # one system connector per u, y, x element, named after the participant
+    want = []
+    for c in comps:
+        want += [s for s, _ in c.inputs + c.outputs + c.states]
+    assert [c.name for c in ssd.system.connectors] == want
+    v1 = paper.followers[0]
+    assert [c.name for c in ssd.system.connectors if c.name.startswith("vehicle1_u")] == [
+        f"vehicle1_u{j}" for j in range(1, v1.m + 1)
+    ]
+    assert len(ssd.system.connections) == len(want)
+    # the bindings hold the FMU's start values, every digit
+    bound = {p.name: p.value for p in ssd.system.elements[1].parameterBindings[0].parameterValues[0].parameters}
+    assert float(bound["Ts"]) == paper.run.Ts
+    if fmi == 2:
+        for i in range(v1.n):
+            for j in range(v1.n):
+                assert float(bound[f"A[{i + 1},{j + 1}]"]) == v1.A[i, j]
+            assert float(bound[f"x0[{i + 1}]"]) == v1.x0[i]
+        assert len(bound) == 1 + v1.n * v1.n + v1.n * v1.m + v1.p * v1.n + v1.p * v1.m + v1.n
+    else:
+        assert set(bound) == {"Ts"}  # SSP 1.0 parameters are scalars: arrays stay in the FMU
+
+
+def test_libcosim_steps_the_export_bit_identical_to_bipforms_plants(paper, exported, tmp_path):
+    cosim = pytest.importorskip("libcosimpy.CosimExecution")
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimManipulator import CosimManipulator
+    from libcosimpy.CosimObserver import CosimObserver
+
+    log_output_level(CosimLogLevel.ERROR)
+    path, comps = exported
+    folder = tmp_path / "unzipped"
+    with zipfile.ZipFile(path) as zf:
+        zf.extractall(folder)
+    Ts_ns = round(paper.run.Ts * 1e9)
+    ex = cosim.CosimExecution.from_ssp_file(ssp_path=str(folder / VARIANT_SSD), step_size=Ts_ns)
+    observer = CosimObserver.create_last_value()
+    ex.add_observer(observer)
+    manip = CosimManipulator.create_override()
+    ex.add_manipulator(manip)
+    index = {s.name.decode(): s.index for s in ex.slave_infos()}
+    assert set(index) == {c.name for c in comps}
+    refs = {
+        c.name: {v.name.decode(): v.reference for v in ex.slave_variables(index[c.name])}
+        for c in comps
+    }
+
+    parts = build_plants(paper, tmp_path / "fmus")
+    plants = [parts.leader, *parts.followers]
+    for p in plants:
+        p.setup()
+    rng = np.random.default_rng(4)
+    K = 40
+    got_cosim, got_own = [], []
+    try:
+        for k in range(K):
+            us = [np.zeros(0)] + [rng.normal(size=f.m) for f in paper.followers]
+            for c, u in zip(comps, us):
+                if len(u):
+                    vrs = [refs[c.name][var] for _, var in c.inputs]
+                    assert manip.slave_real_values(index[c.name], vrs, [float(v) for v in u])
+            assert ex.step(1)
+            row_c, row_o = [], []
+            for c, p, u in zip(comps, plants, us):
+                vrs = [refs[c.name][var] for _, var in c.outputs + c.states]
+                row_c.append(np.array(observer.last_real_values(index[c.name], vrs)))
+                p.set_inputs(u)
+                p.do_step(k)
+                y, x = p.get()  # after the step, u(k) still applied: what libcosim observes
+                row_o.append(np.concatenate([y, x]))
+            got_cosim.append(np.concatenate(row_c))
+            got_own.append(np.concatenate(row_o))
+    finally:
+        for p in plants:
+            p.terminate()
+    assert ex.status().current_time == K * Ts_ns
+    A, B = np.array(got_cosim), np.array(got_own)
+    assert A.shape == (K, sum(len(c.outputs) + len(c.states) for c in comps))
+    assert np.max(np.abs(B)) > 1.0  # the inputs moved the plants
+    assert np.array_equal(A, B), f"max difference {np.max(np.abs(A - B))}"
+
+
+def test_libcosim_applies_the_exported_bindings(paper, exported, tmp_path):
+    """Changing a bound start value in the SSD changes what libcosim simulates."""
+    cosim = pytest.importorskip("libcosimpy.CosimExecution")
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
+    from lxml import etree
+
+    log_output_level(CosimLogLevel.ERROR)
+    path, _ = exported
+    folder = tmp_path / "unzipped"
+    with zipfile.ZipFile(path) as zf:
+        zf.extractall(folder)
+    tree = etree.parse(str(folder / VARIANT_SSD))
+    (value,) = tree.xpath(
+        "//ssd:Component[@name='vehicle2']//ssv:Parameter[@name='x0[1]']/ssv:Real", namespaces=NS
+    )
+    value.set("value", "123.5")
+    tree.write(str(folder / "Edited.ssd"), xml_declaration=True, encoding="UTF-8")
+    ex = cosim.CosimExecution.from_ssp_file(
+        ssp_path=str(folder / "Edited.ssd"), step_size=round(paper.run.Ts * 1e9)
+    )
+    ob = CosimObserver.create_last_value()
+    ex.add_observer(ob)
+    idx = {s.name.decode(): s.index for s in ex.slave_infos()}["vehicle2"]
+    refs = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}
+    assert ex.step(1)
+    f = paper.followers[1]
+    x0 = f.x0.copy()
+    x0[0] = 123.5
+    x1 = f.A @ x0  # u = 0
+    assert ob.last_real_values(idx, [refs["x[1]"]]) == [x1[0]]
+
+
+def test_export_cli(tmp_path, capsys):
+    from bipform.orchestrator.cli import main
+
+    out = tmp_path / "p.ssp"
+    assert main(["ssp", "export", str(SPECS / "paper_example.toml"), "--out", str(out), "--fmi", "3"]) == 0
+    assert "7 components (FMI 3)" in capsys.readouterr().out
+    doc = read_ssp(out)
+    assert [c.name for c in doc.system.components][0] == "leader"
+    assert main(["ssp", "export", str(SPECS / "paper_example.toml")]) == 2  # --out missing
+    assert main(["ssp", "export", str(tmp_path / "none.toml"), "--out", str(out)]) == 1
+    assert "error:" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------- import
+
+
+def test_round_trip_paper_example_bit_identical(paper, exported, tmp_path):
+    path, comps = exported
+    shutil.copy(path, tmp_path / "plants.ssp")
+    spec = tmp_path / "imported.toml"
+    spec.write_text(_import_text(comps, "plants.ssp"))
+    imported = load_scenario(spec)
+    for f in imported.followers:
+        assert f.fmu is not None and Path(f.fmu.path).name == f"{f.name}.fmu"
+        assert "ssp" in Path(f.fmu.path).parts  # extracted from the archive, not rebuilt
+        assert dict(f.fmu.parameters)["Ts"] == paper.run.Ts
+    a, b = Recorder(), Recorder()
+    ra = run(paper, observers=[a], fmu_dir=tmp_path / "own")
+    rb = run(imported, observers=[b], fmu_dir=tmp_path / "imp")
+    assert ra.status == rb.status == "ok", (ra.error, rb.error)
+    assert len(a.records) == len(b.records) == paper.run.steps
+    assert np.array_equal([r.r for r in a.records], [r.r for r in b.records])
+    for key in ("x", "y", "u", "eta", "e"):
+        assert np.array_equal(stacked(a.records, key), stacked(b.records, key)), key
+    assert rb.converged
+
+
+_OMS_SSD = """<?xml version="1.0" encoding="UTF-8"?>
+<ssd:SystemStructureDescription xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon"
+  xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription"
+  xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues"
+  xmlns:ssm="http://ssp-standard.org/SSP1/SystemStructureParameterMapping"
+  xmlns:ssb="http://ssp-standard.org/SSP1/SystemStructureSignalDictionary"
+  xmlns:oms="https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd"
+  name="vehicle" version="1.0">
+  <ssd:System name="root">
+    <ssd:Connectors>
+      <ssd:Connector name="ux" kind="input"><ssc:Real /></ssd:Connector>
+      <ssd:Connector name="uy" kind="input"><ssc:Real /></ssd:Connector>
+      <ssd:Connector name="px" kind="output"><ssc:Real /></ssd:Connector>
+      <ssd:Connector name="py" kind="output"><ssc:Real /></ssd:Connector>
+    </ssd:Connectors>
+    <ssd:Elements>
+      <ssd:Component name="body" type="application/x-fmu-sharedlibrary" source="resources/body.fmu">
+        <ssd:Connectors>
+          <ssd:Connector name="u[1]" kind="input"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="u[2]" kind="input"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="y[1]" kind="output"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="y[2]" kind="output"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="x[1]" kind="output"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="x[2]" kind="output"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="x[3]" kind="output"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="x[4]" kind="output"><ssc:Real /></ssd:Connector>
+        </ssd:Connectors>
+        <ssd:ParameterBindings>
+          <ssd:ParameterBinding source="resources/body.ssv" />
+          <ssd:ParameterBinding>
+            <ssd:ParameterValues>
+              <ssv:ParameterSet version="1.0" name="parameters">
+                <ssv:Parameters>
+{inline}
+                </ssv:Parameters>
+              </ssv:ParameterSet>
+            </ssd:ParameterValues>
+          </ssd:ParameterBinding>
+        </ssd:ParameterBindings>
+      </ssd:Component>
+    </ssd:Elements>
+    <ssd:Connections>
+      <ssd:Connection startElement="" startConnector="ux" endElement="body" endConnector="u[1]" />
+      <ssd:Connection startConnector="uy" endElement="body" endConnector="u[2]" />
+      <ssd:Connection startElement="body" startConnector="y[1]" endConnector="px" />
+      <ssd:Connection startElement="body" startConnector="y[2]" endConnector="py"{transform}
+    </ssd:Connections>
+    <ssd:Annotations>
+      <ssc:Annotation type="org.openmodelica">
+        <oms:Annotations><oms:SimulationInformation><oms:FixedStepMaster description="oms-ma" stepSize="0.1" /></oms:SimulationInformation></oms:Annotations>
+      </ssc:Annotation>
+    </ssd:Annotations>
+  </ssd:System>
+  <ssd:DefaultExperiment startTime="0.000000" stopTime="15.000000">
+    <ssd:Annotations>
+      <ssc:Annotation type="org.openmodelica">
+        <oms:Annotations><oms:SimulationInformation resultFile="vehicle_res.mat" loggingInterval="0.0" /></oms:Annotations>
+      </ssc:Annotation>
+    </ssd:Annotations>
+  </ssd:DefaultExperiment>
+</ssd:SystemStructureDescription>
+"""
+
+_SSV = """<?xml version="1.0" encoding="UTF-8"?>
+<ssv:ParameterSet xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues"
+  version="1.0" name="body">
+  <ssv:Parameters>
+{params}
+  </ssv:Parameters>
+</ssv:ParameterSet>
+"""
+
+
+def _param(name, value):
+    return f'<ssv:Parameter name="{name}"><ssv:Real value="{value!r}" /></ssv:Parameter>'
+
+
+def _handmade_ssp(tmp_path, f, *, transform="/>", ssd=None, extra=()):
+    """An SSP as OMSimulator writes one: a body FMU built with WRONG defaults whose true
+    A, B (from an .ssv) and x0 (inline) come from the parameter bindings."""
+    from bipform.fmus.builder import build_plant_fmu
+
+    wrong = build_plant_fmu(
+        tmp_path / "body.fmu",
+        np.eye(f.n) * 0.5,
+        np.zeros_like(f.B),
+        f.C,
+        f.D,
+        np.zeros(f.n),
+        0.1,
+        model_name="body",
+    )
+    ab = [
+        _param(f"{lab}[{i + 1},{j + 1}]", float(M[i, j]))
+        for lab, M in (("A", f.A), ("B", f.B))
+        for i in range(M.shape[0])
+        for j in range(M.shape[1])
+    ]
+    x0 = [_param(f"x0[{i + 1}]", float(v)) for i, v in enumerate(f.x0)]
+    out = tmp_path / "vehicle.ssp"
+    text = ssd or _OMS_SSD.replace("{inline}", "\n".join(x0)).replace("{transform}", transform)
+    with zipfile.ZipFile(out, "w") as zf:
+        zf.writestr("SystemStructure.ssd", text)
+        zf.writestr("resources/body.ssv", _SSV.replace("{params}", "\n".join(ab)))
+        zf.write(wrong, "resources/body.fmu")
+        for name, data in extra:
+            zf.writestr(name, data)
+    return out
+
+
+_HANDMADE_PLANT = (
+    'plant = { ssp = "vehicle.ssp", inputs = ["ux", "uy"], outputs = ["px", "py"], '
+    'states = ["body.x[1]", "body.x[2]", "body.x[3]", "body.x[4]"], model = "given" }'
+)
+
+
+def test_handmade_omsimulator_style_ssp_imports_and_runs(paper, tmp_path):
+    f = paper.followers[0]
+    _handmade_ssp(tmp_path, f)
+    text = (SPECS / "paper_example.toml").read_text()
+    text = text.replace('name = "vehicle1"', 'name = "vehicle1"\n' + _HANDMADE_PLANT, 1)
+    sc = loads_scenario(text, source="handmade.toml", base=tmp_path)
+    ref = sc.followers[0].fmu
+    assert ref.inputs == ("u[1]", "u[2]") and ref.outputs == ("y[1]", "y[2]")
+    params = dict(ref.parameters)
+    assert params["A[1,1]"] == f.A[0, 0] and params["x0[1]"] == f.x0[0]
+    a, b = Recorder(), Recorder()
+    ra = run(paper, observers=[a], fmu_dir=tmp_path / "own", steps=60)
+    rb = run(sc, observers=[b], fmu_dir=tmp_path / "imp", steps=60)
+    assert ra.status == rb.status == "ok", (ra.error, rb.error)
+    # the FMU's own defaults (A = I/2, B = 0, x0 = 0) would give other numbers: the
+    # bindings (.ssv then inline) were applied, so the run is the paper's, bit for bit
+    for key in ("x", "y", "u", "e"):
+        assert np.array_equal(stacked(a.records, key), stacked(b.records, key)), key
+
+
+# ---------------------------------------------------------------------------------- errors
+
+
+def _spec_with(tmp_path, plant=_HANDMADE_PLANT):
+    text = (SPECS / "paper_example.toml").read_text()
+    return text.replace('name = "vehicle1"', 'name = "vehicle1"\n' + plant, 1)
+
+
+@pytest.mark.parametrize(
+    ("edit", "expect"),
+    [
+        (
+            {"transform": '><ssc:LinearTransformation factor="2.0" offset="0.5" /></ssd:Connection>'},
+            ["Connection body.y[2] -> py", "LinearTransformation factor=2.0", "supported"],
+        ),
+        (
+            {"transform": '><ssc:BooleanMappingTransformation><ssc:MapEntry source="true" target="false"/></ssc:BooleanMappingTransformation></ssd:Connection>'},
+            ["ssc:BooleanMappingTransformation", "supported: ssc:LinearTransformation"],
+        ),
+    ],
+)
+def test_unsupported_connection_features_are_named(paper, tmp_path, edit, expect):
+    _handmade_ssp(tmp_path, paper.followers[0], **edit)
+    with pytest.raises(SpecError) as exc:
+        loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)
+    msg = str(exc.value)
+    assert msg.startswith("s.toml: followers[0].plant.ssp: ") and "vehicle.ssp" in msg
+    for part in expect:
+        assert part in msg
+
+
+_SSM = (
+    '<ssm:ParameterMapping xmlns:ssm="http://ssp-standard.org/SSP1/SystemStructureParameterMapping"'
+    ' version="1.0"><ssm:MappingEntry source="k" target="A[1,1]"/></ssm:ParameterMapping>'
+)
+
+
+def _ssd_variant(old, new):
+    assert old in _OMS_SSD
+    return _OMS_SSD.replace(old, new).replace("{inline}", "").replace("{transform}", "/>")
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "expect"),
+    [
+        ('name="vehicle" version="1.0"', 'name="vehicle" version="2.0"', ["version='2.0'", "supported: SSP 1.0"]),
+        ('<ssd:System name="root">', '<ssd:System>', ["SystemStructureDescription.xsd", "line 9", "name"]),
+        (
+            '<ssd:Connector name="px" kind="output"><ssc:Real /></ssd:Connector>',
+            '<ssd:Connector name="px" kind="output"><ssc:Real unit="mm" /></ssd:Connector>',
+            [],  # units only on one end: nothing to convert
+        ),
+        (
+            'type="application/x-fmu-sharedlibrary" source="resources/body.fmu"',
+            'type="application/x-ssp-package" source="resources/body.fmu"',
+            ["Component 'body'", "application/x-ssp-package", "supported: FMU components"],
+        ),
+        (
+            'source="resources/body.fmu"',
+            'source="resources/body.fmu" implementation="ModelExchange"',
+            ["implementation='ModelExchange'", "supported: CoSimulation"],
+        ),
+        (
+            '<ssd:ParameterBinding source="resources/body.ssv" />',
+            '<ssd:ParameterBinding source="resources/body.ssv"><ssd:ParameterMapping source="resources/m.ssm"/></ssd:ParameterBinding>',
+            ["ParameterMapping is not supported", "supported: ParameterValues"],
+        ),
+        (
+            '<ssd:ParameterBinding source="resources/body.ssv" />',
+            '<ssd:ParameterBinding source="resources/missing.ssv" />',
+            ["resources/missing.ssv", "no such file in the archive"],
+        ),
+    ],
+)
+def test_unsupported_or_invalid_ssd_is_named(paper, tmp_path, old, new, expect):
+    ssd = _ssd_variant(old, new)
+    _handmade_ssp(tmp_path, paper.followers[0], ssd=ssd, extra=[("resources/m.ssm", _SSM)])
+    if not expect:
+        sc = loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)
+        assert sc.followers[0].fmu.outputs == ("y[1]", "y[2]")
+        return
+    with pytest.raises(SpecError) as exc:
+        loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)
+    msg = str(exc.value)
+    assert "vehicle.ssp" in msg and "SystemStructure.ssd" in msg or "resources/" in msg
+    for part in expect:
+        assert part in msg, msg
+
+
+def test_unit_conversion_is_refused(paper, tmp_path):
+    ssd = _ssd_variant(
+        '<ssd:Connector name="px" kind="output"><ssc:Real /></ssd:Connector>',
+        '<ssd:Connector name="px" kind="output"><ssc:Real unit="mm" /></ssd:Connector>',
+    ).replace(
+        '<ssd:Connector name="y[1]" kind="output"><ssc:Real /></ssd:Connector>',
+        '<ssd:Connector name="y[1]" kind="output"><ssc:Real unit="m" /></ssd:Connector>',
+    )
+    _handmade_ssp(tmp_path, paper.followers[0], ssd=ssd)
+    with pytest.raises(SpecError, match=r"unit conversion 'mm' -> 'm' is not supported"):
+        loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)
+    suppressed = ssd.replace('endConnector="px" />', 'endConnector="px" suppressUnitConversion="true" />')
+    _handmade_ssp(tmp_path, paper.followers[0], ssd=suppressed)
+    loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)
+
+
+def test_mapping_errors_name_the_connector(paper, tmp_path):
+    _handmade_ssp(tmp_path, paper.followers[0])
+    bad = _HANDMADE_PLANT.replace('"ux"', '"speed"')
+    with pytest.raises(SpecError, match=r"no system connector 'speed' \(system connectors: ux, uy, px, py"):
+        loads_scenario(_spec_with(tmp_path, bad), source="s.toml", base=tmp_path)
+    swapped = _HANDMADE_PLANT.replace('inputs = ["ux", "uy"]', 'inputs = ["px", "uy"]')
+    with pytest.raises(SpecError, match=r"System Connector 'px'.*kind='output', mapped as an input"):
+        loads_scenario(_spec_with(tmp_path, swapped), source="s.toml", base=tmp_path)
+    both = _spec_with(tmp_path).replace(
+        _HANDMADE_PLANT, _HANDMADE_PLANT + '\nfmu = { path = "x.fmu", inputs = ["a"], outputs = ["b", "c"] }'
+    )
+    with pytest.raises(SpecError, match="either fmu or plant"):
+        loads_scenario(both, source="s.toml", base=tmp_path)
+
+
+def test_two_components_need_the_system_model(paper, exported, tmp_path):
+    path, comps = exported
+    shutil.copy(path, tmp_path / "plants.ssp")
+    plant = (
+        'plant = { ssp = "plants.ssp", inputs = ["vehicle1_u1", "vehicle2_u2"], '
+        'outputs = ["vehicle1_y1", "vehicle1_y2"], model = "given" }'
+    )
+    with pytest.raises(SpecError, match=r"reach 2 components \(vehicle1, vehicle2\).*supported: one FMU component"):
+        loads_scenario(_spec_with(tmp_path, plant), source="s.toml", base=tmp_path)
+
+
+def test_reader_errors(tmp_path):
+    bad = tmp_path / "x.ssp"
+    bad.write_text("not a zip")
+    with pytest.raises(SspError, match="not an SSP archive"):
+        read_ssp(bad)
+    with zipfile.ZipFile(bad, "w") as zf:
+        zf.writestr("other.ssd", "<a/>")
+    with pytest.raises(SspError, match="has no SystemStructure.ssd"):
+        read_ssp(bad)
+    with zipfile.ZipFile(bad, "w") as zf:
+        zf.writestr("SystemStructure.ssd", "<a>")
+    with pytest.raises(SspError, match="not well-formed XML"):
+        read_ssp(bad)
