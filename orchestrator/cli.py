@@ -262,7 +262,9 @@ def _parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("ssp", help="SSP tools (export the plants, check an .ssp)")
     sps = sp.add_subparsers(dest="ssp_command", metavar="ACTION")
-    sps.add_parser("export", help="write the scenario's plants as an SSP 1.0 archive", add_help=False)
+    sps.add_parser(
+        "export", help="write the scenario's plants as an SSP 1.0 archive", add_help=False
+    )
     sps.add_parser("check", help="read and validate an .ssp, list what it holds", add_help=False)
     v = sub.add_parser("verify", help="verify a recorded MCAP log", add_help=False)
     v.add_argument("rest", nargs=argparse.REMAINDER)

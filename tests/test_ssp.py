@@ -114,7 +114,10 @@ def test_export_is_schema_valid_and_fmpy_reads_it(paper, tmp_path, fmi):
     ]
     assert len(ssd.system.connections) == len(want)
     # the bindings hold the FMU's start values, every digit
-    bound = {p.name: p.value for p in ssd.system.elements[1].parameterBindings[0].parameterValues[0].parameters}
+    bound = {
+        p.name: p.value
+        for p in ssd.system.elements[1].parameterBindings[0].parameterValues[0].parameters
+    }
     assert float(bound["Ts"]) == paper.run.Ts
     if fmi == 2:
         for i in range(v1.n):
@@ -222,7 +225,10 @@ def test_export_cli(tmp_path, capsys):
     from bipform.orchestrator.cli import main
 
     out = tmp_path / "p.ssp"
-    assert main(["ssp", "export", str(SPECS / "paper_example.toml"), "--out", str(out), "--fmi", "3"]) == 0
+    assert (
+        main(["ssp", "export", str(SPECS / "paper_example.toml"), "--out", str(out), "--fmi", "3"])
+        == 0
+    )
     assert "7 components (FMI 3)" in capsys.readouterr().out
     doc = read_ssp(out)
     assert [c.name for c in doc.system.components][0] == "leader"
@@ -403,11 +409,15 @@ def _spec_with(tmp_path, plant=_HANDMADE_PLANT):
     ("edit", "expect"),
     [
         (
-            {"transform": '><ssc:LinearTransformation factor="2.0" offset="0.5" /></ssd:Connection>'},
+            {
+                "transform": '><ssc:LinearTransformation factor="2.0" offset="0.5" /></ssd:Connection>'
+            },
             ["Connection body.y[2] -> py", "LinearTransformation factor=2.0", "supported"],
         ),
         (
-            {"transform": '><ssc:BooleanMappingTransformation><ssc:MapEntry source="true" target="false"/></ssc:BooleanMappingTransformation></ssd:Connection>'},
+            {
+                "transform": '><ssc:BooleanMappingTransformation><ssc:MapEntry source="true" target="false"/></ssc:BooleanMappingTransformation></ssd:Connection>'
+            },
             ["ssc:BooleanMappingTransformation", "supported: ssc:LinearTransformation"],
         ),
     ],
@@ -436,8 +446,16 @@ def _ssd_variant(old, new):
 @pytest.mark.parametrize(
     ("old", "new", "expect"),
     [
-        ('name="vehicle" version="1.0"', 'name="vehicle" version="2.0"', ["version='2.0'", "supported: SSP 1.0"]),
-        ('<ssd:System name="root">', '<ssd:System>', ["SystemStructureDescription.xsd", "line 9", "name"]),
+        (
+            'name="vehicle" version="1.0"',
+            'name="vehicle" version="2.0"',
+            ["version='2.0'", "supported: SSP 1.0"],
+        ),
+        (
+            '<ssd:System name="root">',
+            "<ssd:System>",
+            ["SystemStructureDescription.xsd", "line 9", "name"],
+        ),
         (
             '<ssd:Connector name="px" kind="output"><ssc:Real /></ssd:Connector>',
             '<ssd:Connector name="px" kind="output"><ssc:Real unit="mm" /></ssd:Connector>',
@@ -491,7 +509,9 @@ def test_unit_conversion_is_refused(paper, tmp_path):
     _handmade_ssp(tmp_path, paper.followers[0], ssd=ssd)
     with pytest.raises(SpecError, match=r"unit conversion 'mm' -> 'm' is not supported"):
         loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)
-    suppressed = ssd.replace('endConnector="px" />', 'endConnector="px" suppressUnitConversion="true" />')
+    suppressed = ssd.replace(
+        'endConnector="px" />', 'endConnector="px" suppressUnitConversion="true" />'
+    )
     _handmade_ssp(tmp_path, paper.followers[0], ssd=suppressed)
     loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)
 
@@ -499,13 +519,18 @@ def test_unit_conversion_is_refused(paper, tmp_path):
 def test_mapping_errors_name_the_connector(paper, tmp_path):
     _handmade_ssp(tmp_path, paper.followers[0])
     bad = _HANDMADE_PLANT.replace('"ux"', '"speed"')
-    with pytest.raises(SpecError, match=r"no system connector 'speed' \(system connectors: ux, uy, px, py"):
+    with pytest.raises(
+        SpecError, match=r"no system connector 'speed' \(system connectors: ux, uy, px, py"
+    ):
         loads_scenario(_spec_with(tmp_path, bad), source="s.toml", base=tmp_path)
     swapped = _HANDMADE_PLANT.replace('inputs = ["ux", "uy"]', 'inputs = ["px", "uy"]')
-    with pytest.raises(SpecError, match=r"System Connector 'px'.*kind='output', mapped as an input"):
+    with pytest.raises(
+        SpecError, match=r"System Connector 'px'.*kind='output', mapped as an input"
+    ):
         loads_scenario(_spec_with(tmp_path, swapped), source="s.toml", base=tmp_path)
     both = _spec_with(tmp_path).replace(
-        _HANDMADE_PLANT, _HANDMADE_PLANT + '\nfmu = { path = "x.fmu", inputs = ["a"], outputs = ["b", "c"] }'
+        _HANDMADE_PLANT,
+        _HANDMADE_PLANT + '\nfmu = { path = "x.fmu", inputs = ["a"], outputs = ["b", "c"] }',
     )
     with pytest.raises(SpecError, match="either fmu or plant"):
         loads_scenario(both, source="s.toml", base=tmp_path)
@@ -518,7 +543,9 @@ def test_two_components_need_the_system_model(paper, exported, tmp_path):
         'plant = { ssp = "plants.ssp", inputs = ["vehicle1_u1", "vehicle2_u2"], '
         'outputs = ["vehicle1_y1", "vehicle1_y2"], model = "given" }'
     )
-    with pytest.raises(SpecError, match=r"reach 2 components \(vehicle1, vehicle2\).*supported: one FMU component"):
+    with pytest.raises(
+        SpecError, match=r"reach 2 components \(vehicle1, vehicle2\).*supported: one FMU component"
+    ):
         loads_scenario(_spec_with(tmp_path, plant), source="s.toml", base=tmp_path)
 
 

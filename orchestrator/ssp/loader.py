@@ -1,4 +1,4 @@
-"""A follower's plant from an SSP: ``plant = { ssp = "vehicle.ssp", inputs = [...], outputs = [...] }``.
+"""A follower's plant from an SSP: ``plant = { ssp = "x.ssp", inputs = [...], outputs = [...] }``.
 
 The scenario maps the SSD's system connectors (or a component's connectors written
 ``Component.connector``) to u_i (``inputs``), y_i (``outputs``) and optionally x_i
@@ -20,7 +20,6 @@ element and what is supported.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import zipfile
 from collections.abc import Mapping
@@ -206,9 +205,7 @@ def _resolve(doc: SspDocument, name: str, role: str) -> Endpoint:
     _check_component(doc, comp)
     cc = comp.connector(cname)
     if cc is None:
-        raise SspError(
-            f"{doc.path}: {conn.label()}: component {elem!r} has no connector {cname!r}"
-        )
+        raise SspError(f"{doc.path}: {conn.label()}: component {elem!r} has no connector {cname!r}")
     if cc.kind not in (role, "inout"):
         raise SspError(
             f"{doc.path}: {conn.label()}: {elem}.{cname} has kind={cc.kind!r}, but {name!r} is "

@@ -131,8 +131,10 @@ class SspConnection:
     line: int = 0
 
     def label(self) -> str:
-        a = f"{self.start_element}.{self.start_connector}" if self.start_element else (
-            self.start_connector
+        a = (
+            f"{self.start_element}.{self.start_connector}"
+            if self.start_element
+            else (self.start_connector)
         )
         b = f"{self.end_element}.{self.end_connector}" if self.end_element else self.end_connector
         return f"Connection {a} -> {b} (line {self.line})"
@@ -264,7 +266,10 @@ def _parameter_set(ps: Any, where: str) -> list[SspParameter]:
             if te is not None:
                 out.append(
                     SspParameter(
-                        name=p.get("name", ""), type=t, value=te.get("value", ""), unit=te.get("unit")
+                        name=p.get("name", ""),
+                        type=t,
+                        value=te.get("value", ""),
+                        unit=te.get("unit"),
                     )
                 )
                 break
@@ -332,8 +337,7 @@ def _connections(system: Any) -> tuple[SspConnection, ...]:
                 factor=factor,
                 offset=offset,
                 transformation=kind,
-                suppress_unit_conversion=c.get("suppressUnitConversion", "false")
-                in ("true", "1"),
+                suppress_unit_conversion=c.get("suppressUnitConversion", "false") in ("true", "1"),
                 line=c.sourceline or 0,
             )
         )

@@ -37,7 +37,7 @@ from pathlib import Path
 
 from ...agents.control.model import Scenario
 from ...errors import BipformError
-from .parser import NS, SSD_NAME, FMU_TYPE, SspError, validate_xml
+from .parser import FMU_TYPE, NS, SSD_NAME, SspError, validate_xml
 
 __all__ = ["ExportedComponent", "export_ssp", "export_main", "connector_name", "VARIANT_SSD"]
 
@@ -84,7 +84,9 @@ def _start_parameters(md) -> list[tuple[str, float]]:
     return out
 
 
-def _plan(scenario: Scenario, fmu_dir: Path, fmi_version: int) -> list[tuple[ExportedComponent, Path]]:
+def _plan(
+    scenario: Scenario, fmu_dir: Path, fmi_version: int
+) -> list[tuple[ExportedComponent, Path]]:
     import fmpy
 
     from ..master import build_plants
@@ -132,7 +134,7 @@ def _ssd_xml(
 ) -> bytes:
     from lxml import etree
 
-    from ... import __version__
+    from bipform import __version__
 
     E = {k: f"{{{v}}}" for k, v in NS.items()}
     root = etree.Element(
@@ -269,7 +271,10 @@ def export_main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     n_conn = sum(len(c.inputs) + len(c.outputs) + len(c.states) for c in comps)
-    print(f"wrote {path}: SSP 1.0, {len(comps)} components (FMI {args.fmi}), {n_conn} system connectors")
+    print(
+        f"wrote {path}: SSP 1.0, {len(comps)} components (FMI {args.fmi}), "
+        f"{n_conn} system connectors"
+    )
     for c in comps:
         ins = ", ".join(s for s, _ in c.inputs) or "-"
         outs = ", ".join(s for s, _ in c.outputs)
