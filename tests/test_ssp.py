@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import zipfile
 from pathlib import Path
@@ -536,16 +537,244 @@ def test_mapping_errors_name_the_connector(paper, tmp_path):
         loads_scenario(both, source="s.toml", base=tmp_path)
 
 
-def test_two_components_need_the_system_model(paper, exported, tmp_path):
-    path, comps = exported
+def test_two_exported_components_make_one_plant_system(paper, exported, tmp_path):
+    """y1 from vehicle1 and y2 from vehicle2 of the exported SSP: a two-FMU plant system
+    (every system input that reaches the two FMUs must be mapped)."""
+    path, _ = exported
     shutil.copy(path, tmp_path / "plants.ssp")
     plant = (
         'plant = { ssp = "plants.ssp", inputs = ["vehicle1_u1", "vehicle2_u2"], '
-        'outputs = ["vehicle1_y1", "vehicle1_y2"], model = "given" }'
+        'outputs = ["vehicle1_y1", "vehicle2_y2"], model = "identify" }'
     )
-    with pytest.raises(
-        SpecError, match=r"reach 2 components \(vehicle1, vehicle2\).*supported: one FMU component"
-    ):
+    text = _spec_with(tmp_path, plant)
+    with pytest.raises(SpecError, match="the system input 'vehicle1_u2' drives vehicle1.u"):
+        loads_scenario(text, source="s.toml", base=tmp_path)
+    text = text.replace('"vehicle2_u2"]', '"vehicle1_u2", "vehicle2_u1", "vehicle2_u2"]')
+    for key in ("A", "B", "C", "D", "x0"):  # an identified plant has no model in the spec
+        text = re.sub(rf"(name = \"vehicle1\"[\s\S]*?)\n{key} = [^\n]*", r"\1", text, count=1)
+    sc = loads_scenario(text, source="s.toml", base=tmp_path)
+    system = sc.followers[0].fmu.system
+    assert [c.name for c in system.components] == ["vehicle1", "vehicle2"]
+    assert [str(p) for p in system.inputs] == [
+        "vehicle1.u[1]",
+        "vehicle1.u[2]",
+        "vehicle2.u[1]",
+        "vehicle2.u[2]",
+    ]
+    assert [str(p) for p in system.outputs] == ["vehicle1.y[1]", "vehicle2.y[2]"]
+    assert system.connections == ()
+
+
+# --------------------------------------------------------------------- several FMUs, one follower
+
+_F = 0.5  # the LinearTransformation factor on actuator -> body
+_AA = 0.5  # the actuator's lag: xa+ = 0.5 xa + 0.5 u, ya = xa
+
+
+def _system_model(f):
+    """The composite model of actuator -> (factor) -> body, state [xa; xv]."""
+    Aa, Ba, Ca = _AA * np.eye(2), (1 - _AA) * np.eye(2), np.eye(2)
+    A = np.block([[Aa, np.zeros((2, f.n))], [_F * f.B @ Ca, f.A]])
+    B = np.vstack([Ba, np.zeros((f.n, 2))])
+    C = np.hstack([np.zeros((f.p, 2)), f.C])
+    return A, B, C, np.zeros((f.p, 2)), np.concatenate([np.zeros(2), f.x0])
+
+
+def _system_fmus(tmp_path, f):
+    from bipform.fmus.builder import build_plant_fmu
+
+    act = build_plant_fmu(
+        tmp_path / "act.fmu",
+        _AA * np.eye(2),
+        (1 - _AA) * np.eye(2),
+        np.eye(2),
+        np.zeros((2, 2)),
+        np.zeros(2),
+        0.1,
+        model_name="act",
+    )
+    body = build_plant_fmu(
+        tmp_path / "body.fmu", f.A, f.B, f.C, f.D, np.zeros(f.n), 0.1, model_name="body"
+    )
+    return act, body
+
+
+def _model_toml(A, B, C, D, x0):
+    def rows(M):
+        return "[" + ", ".join("[" + ", ".join(repr(float(v)) for v in r) + "]" for r in M) + "]"
+
+    return (
+        f"A = {rows(A)}\nB = {rows(B)}\nC = {rows(C)}\nD = {rows(D)}\n"
+        f"x0 = [{', '.join(repr(float(v)) for v in x0)}]\n"
+    )
+
+
+def _with_vehicle1(text_follower: str) -> str:
+    """The paper example with vehicle1's table replaced (its delta kept)."""
+    text = (SPECS / "paper_example.toml").read_text()
+    start = text.index('name = "vehicle1"')
+    end = text.index("[[followers]]", start)
+    block = text[start:end]
+    delta = next(line for line in block.splitlines() if line.startswith("delta"))
+    return text[:start] + 'name = "vehicle1"\n' + delta + "\n" + text_follower + "\n" + text[end:]
+
+
+_STATES = '["act.x[1]", "act.x[2]", "body.x[1]", "body.x[2]", "body.x[3]", "body.x[4]"]'
+
+_SYS_SSD = """<?xml version="1.0" encoding="UTF-8"?>
+<ssd:SystemStructureDescription xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon"
+  xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription"
+  xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues"
+  name="vehicle" version="1.0">
+  <ssd:System name="root">
+    <ssd:Connectors>
+      <ssd:Connector name="ux" kind="input"><ssc:Real /></ssd:Connector>
+      <ssd:Connector name="uy" kind="input"><ssc:Real /></ssd:Connector>
+      <ssd:Connector name="px" kind="output"><ssc:Real /></ssd:Connector>
+      <ssd:Connector name="py" kind="output"><ssc:Real /></ssd:Connector>
+    </ssd:Connectors>
+    <ssd:Elements>
+      <ssd:Component name="act" type="application/x-fmu-sharedlibrary" source="resources/act.fmu">
+        <ssd:Connectors>
+          <ssd:Connector name="u[1]" kind="input"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="u[2]" kind="input"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="y[1]" kind="output"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="y[2]" kind="output"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="x[1]" kind="output"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="x[2]" kind="output"><ssc:Real /></ssd:Connector>
+        </ssd:Connectors>
+      </ssd:Component>
+      <ssd:Component name="body" type="application/x-fmu-sharedlibrary" source="resources/body.fmu">
+        <ssd:Connectors>
+          <ssd:Connector name="u[1]" kind="input"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="u[2]" kind="input"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="y[1]" kind="output"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="y[2]" kind="output"><ssc:Real /></ssd:Connector>
+          {body_x}
+        </ssd:Connectors>
+        <ssd:ParameterBindings>
+          <ssd:ParameterBinding source="resources/body.ssv" />
+        </ssd:ParameterBindings>
+      </ssd:Component>
+    </ssd:Elements>
+    <ssd:Connections>
+      <ssd:Connection startConnector="ux" endElement="act" endConnector="u[1]" />
+      <ssd:Connection startConnector="uy" endElement="act" endConnector="u[2]" />
+      <ssd:Connection startElement="act" startConnector="y[1]" endElement="body" endConnector="u[1]">
+        <ssc:LinearTransformation factor="{factor}" />
+      </ssd:Connection>
+      <ssd:Connection startElement="body" startConnector="u[2]" endElement="act" endConnector="y[2]">
+        <ssc:LinearTransformation factor="{factor}" />
+      </ssd:Connection>
+      <ssd:Connection startElement="body" startConnector="y[1]" endConnector="px" />
+      <ssd:Connection startElement="body" startConnector="y[2]" endConnector="py" />
+      {extra}
+    </ssd:Connections>
+  </ssd:System>
+</ssd:SystemStructureDescription>
+"""
+
+
+def _system_ssp(tmp_path, f, *, extra="", edit=None):
+    act, body = _system_fmus(tmp_path, f)
+    body_x = "".join(
+        f'<ssd:Connector name="x[{i + 1}]" kind="output"><ssc:Real /></ssd:Connector>'
+        for i in range(f.n)
+    )
+    ssd = (
+        _SYS_SSD.replace("{body_x}", body_x).replace("{factor}", repr(_F)).replace("{extra}", extra)
+    )
+    if edit is not None:
+        ssd = edit(ssd)
+    ssv = _SSV.replace(
+        "{params}", "\n".join(_param(f"x0[{i + 1}]", float(v)) for i, v in enumerate(f.x0))
+    )
+    out = tmp_path / "vehicle.ssp"
+    with zipfile.ZipFile(out, "w") as zf:
+        zf.writestr("SystemStructure.ssd", ssd)
+        zf.writestr("resources/body.ssv", ssv)
+        zf.write(act, "resources/act.fmu")
+        zf.write(body, "resources/body.fmu")
+    return out
+
+
+def test_toml_and_ssp_plant_systems_give_bit_identical_runs(paper, tmp_path):
+    """Two FMUs (actuator -> factor 0.5 -> body) as vehicle1: the TOML system form and the
+    SSP form of the same system run bit for bit alike, and match the numpy reference."""
+    from bipform.agents.control.design import design
+    from bipform.agents.control.refsim import simulate
+
+    f = paper.followers[0]
+    A, B, C, D, x0 = _system_model(f)
+    model = _model_toml(A, B, C, D, x0)
+    _system_ssp(tmp_path, f)
+    x0_body = ", ".join(f'"x0[{i + 1}]" = {float(v)!r}' for i, v in enumerate(f.x0))
+    toml_form = _with_vehicle1(
+        model + 'fmu = { components = [{ name = "act", path = "act.fmu" }, '
+        f'{{ name = "body", path = "body.fmu", parameters = {{ {x0_body} }} }}], '
+        'connections = [{ from = "act.y[1]", to = "body.u[1]", factor = 0.5 }, '
+        '{ from = "act.y[2]", to = "body.u[2]", factor = 0.5 }], '
+        'inputs = ["act.u[1]", "act.u[2]"], outputs = ["body.y[1]", "body.y[2]"], '
+        f'states = {_STATES}, model = "given" }}'
+    )
+    ssp_form = _with_vehicle1(
+        model + 'plant = { ssp = "vehicle.ssp", inputs = ["ux", "uy"], outputs = ["px", "py"], '
+        f'states = {_STATES}, model = "given" }}'
+    )
+    sc_t = loads_scenario(toml_form, source="toml.toml", base=tmp_path)
+    sc_s = loads_scenario(ssp_form, source="ssp.toml", base=tmp_path)
+    sys_t, sys_s = sc_t.followers[0].fmu.system, sc_s.followers[0].fmu.system
+    assert sys_s is not None and sys_s.order == ("act", "body")
+    assert [(str(c.src), str(c.dst), c.factor) for c in sys_s.connections] == [
+        ("act.y[1]", "body.u[1]", 0.5),
+        ("act.y[2]", "body.u[2]", 0.5),  # written body -> act in the SSD: oriented by kind
+    ]
+    assert dict(sys_s.components[1].parameters)["x0[1]"] == f.x0[0]
+    assert sys_t.inputs == sys_s.inputs and sys_t.outputs == sys_s.outputs
+    K = 80
+    a, b = Recorder(), Recorder()
+    ra = run(sc_t, observers=[a], steps=K, fmu_dir=tmp_path / "t")
+    rb = run(sc_s, observers=[b], steps=K, fmu_dir=tmp_path / "s")
+    assert ra.status == rb.status == "ok", (ra.error, rb.error)
+    for key in ("x", "y", "u", "eta", "e"):
+        assert np.array_equal(stacked(a.records, key), stacked(b.records, key)), key
+    tr = simulate(sc_s, design(sc_s, "state"), K)
+    y = stacked(b.records, "y")
+    assert np.max(np.abs(y - tr.y.reshape(K, -1))) <= 1e-9 * max(1.0, np.max(np.abs(y)))
+    x1 = np.array([r.x[0] for r in b.records])
+    assert np.max(np.abs(x1 - tr.x[:, : A.shape[0]])) <= 1e-9 * max(1.0, np.max(np.abs(x1)))
+
+
+def test_algebraic_loop_in_an_ssp_is_refused_by_name(paper, tmp_path):
+    f = paper.followers[0]
+    loop = (
+        '<ssd:Connection startElement="body" startConnector="y[1]" endElement="act" '
+        'endConnector="u[1]" />'
+    )
+    _system_ssp(
+        tmp_path,
+        f,
+        edit=lambda t: t.replace(
+            '<ssd:Connection startConnector="ux" endElement="act" endConnector="u[1]" />', loop
+        ),
+    )
+    plant = (
+        'plant = { ssp = "vehicle.ssp", inputs = ["uy"], outputs = ["px", "py"], model = "given" }'
+    )
+    with pytest.raises(SpecError) as exc:
+        loads_scenario(_spec_with(tmp_path, plant), source="s.toml", base=tmp_path)
+    msg = str(exc.value)
+    assert "vehicle.ssp: SystemStructure.ssd: Connections:" in msg
+    assert "act -> body -> act" in msg or "body -> act -> body" in msg
+    assert "supported: connections without algebraic loops" in msg
+
+
+def test_unmapped_system_input_into_the_plant_is_refused(paper, tmp_path):
+    _system_ssp(tmp_path, paper.followers[0])
+    plant = (
+        'plant = { ssp = "vehicle.ssp", inputs = ["ux"], outputs = ["px", "py"], model = "given" }'
+    )
+    with pytest.raises(SpecError, match=r"the system input 'uy' drives act.u\[2\]"):
         loads_scenario(_spec_with(tmp_path, plant), source="s.toml", base=tmp_path)
 
 

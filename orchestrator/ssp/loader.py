@@ -3,19 +3,30 @@
 The scenario maps the SSD's system connectors (or a component's connectors written
 ``Component.connector``) to u_i (``inputs``), y_i (``outputs``) and optionally x_i
 (``states``). The loader follows each mapped connector through the system's connections to
-the FMU component it reaches and turns the SSP into the same third-party mapping a
-``fmu = { path, inputs, outputs, states, parameters }`` table gives
-(:mod:`~bipform.orchestrator.plants.thirdparty`): the component's FMU is extracted from the
-archive into the FMU cache (content-addressed, ``$BIPFORM_FMU_CACHE/ssp/``), its parameter
-bindings (inline ``ssv:ParameterSet`` and ``.ssv`` files, in document order) become its start
-values, and the plant table's own ``parameters`` are applied after them. Components no mapped
-connector reaches are not used (so one follower can be taken out of a whole exported system).
+the FMU component it reaches, then takes every component connected to those (through
+connections between two components) as the follower's plant, and writes the SSP as the
+``fmu = {...}`` table a scenario would give (:mod:`~bipform.orchestrator.plants.thirdparty`):
 
-Supported here: one FMU component (Co-Simulation, FMI 2 or 3) per follower, Real connectors,
-identity connections (no transformation, or ``ssc:LinearTransformation`` factor 1 offset 0),
-equal units (or ``suppressUnitConversion="true"``), Real parameter values. Everything else is
-refused with an :class:`~bipform.orchestrator.ssp.parser.SspError` naming the file, the
-element and what is supported.
+- one component and no connections inside: ``fmu = { path, inputs, outputs, states,
+  parameters }`` (one FMU, as a third-party follower);
+- several components: a plant system (:mod:`~bipform.orchestrator.plants.system`),
+  ``fmu = { components = [{name, path, parameters}], connections = [{from, to, factor,
+  offset}], inputs = ["component.variable", ...], ... }``; each connection between two
+  components runs from the output to the input connector, with its
+  ``ssc:LinearTransformation`` as ``factor`` / ``offset``.
+
+Each component's FMU is extracted from the archive into the FMU cache (content-addressed,
+``$BIPFORM_FMU_CACHE/ssp/``); its parameter bindings (inline ``ssv:ParameterSet`` and
+``.ssv`` files, in document order) become its start values; the plant table's own
+``parameters`` are applied after them. Components the mapped connectors do not reach are not
+used (so one follower can be taken out of a whole exported system).
+
+Supported: FMU components (Co-Simulation, FMI 2 or 3) of the top-level system, Real
+connectors, LinearTransformation on connections between two components (identity on the
+connections of the mapped system connectors), equal units (or
+``suppressUnitConversion="true"``), Real parameter values, connections without algebraic
+loops. Everything else is refused with an :class:`~bipform.orchestrator.ssp.parser.SspError`
+naming the file, the element and what is supported.
 """
 
 from __future__ import annotations
@@ -66,20 +77,29 @@ class Endpoint:
 
 
 @dataclass(frozen=True)
+class Link:
+    """A connection between two components, oriented from the output to the input."""
+
+    src: tuple[str, str]
+    dst: tuple[str, str]
+    factor: float
+    offset: float
+    connection: SspConnection
+
+
+@dataclass(frozen=True)
 class PlantMapping:
-    """A follower's mapping resolved in an SSP: the components and connectors it uses."""
+    """A follower's mapping resolved in an SSP: the components and connections it uses.
+
+    ``components``: in document order; ``links``: the connections between them.
+    """
 
     doc: SspDocument
     inputs: tuple[Endpoint, ...]
     outputs: tuple[Endpoint, ...]
     states: tuple[Endpoint, ...]
-
-    @property
-    def components(self) -> tuple[SspComponent, ...]:
-        seen: dict[str, SspComponent] = {}
-        for e in self.inputs + self.outputs + self.states:
-            seen.setdefault(e.component.name, e.component)
-        return tuple(seen.values())
+    components: tuple[SspComponent, ...] = ()
+    links: tuple[Link, ...] = ()
 
 
 def _check_component(doc: SspDocument, comp: SspComponent) -> None:
@@ -113,18 +133,26 @@ def _check_component(doc: SspDocument, comp: SspComponent) -> None:
             )
 
 
-def _check_connection(doc: SspDocument, conn: SspConnection, a: SspConnector, b: SspConnector):
+def _check_connection(
+    doc: SspDocument,
+    conn: SspConnection,
+    a: SspConnector,
+    b: SspConnector,
+    *,
+    boundary: bool = True,
+) -> None:
     el = conn.label()
     if conn.transformation and conn.transformation != "LinearTransformation":
         raise SspError(
             f"{doc.path}: {el}: ssc:{conn.transformation} is not supported (supported: "
             "ssc:LinearTransformation)"
         )
-    if conn.factor != 1.0 or conn.offset != 0.0:
+    if boundary and (conn.factor != 1.0 or conn.offset != 0.0):
         raise SspError(
             f"{doc.path}: {el}: ssc:LinearTransformation factor={conn.factor!r} "
-            f"offset={conn.offset!r} on a single-FMU plant (supported here: factor 1, offset 0; "
-            "scale u or y in the FMU or the scenario instead)"
+            f"offset={conn.offset!r} on a mapped system connector (supported: "
+            "LinearTransformation on connections between two components; factor 1, offset 0 "
+            "where u or y enters or leaves the plant)"
         )
     if not conn.suppress_unit_conversion and a.unit and b.unit and a.unit != b.unit:
         raise SspError(
@@ -215,28 +243,127 @@ def _resolve(doc: SspDocument, name: str, role: str) -> Endpoint:
     return Endpoint(name, comp, cc, conn)
 
 
+def _link(doc: SspDocument, conn: SspConnection) -> Link:
+    """A connection between two components, oriented output -> input."""
+    system = doc.system
+    ends = []
+    for elem, cname in (
+        (conn.start_element, conn.start_connector),
+        (conn.end_element, conn.end_connector),
+    ):
+        comp = system.component(elem or "")
+        if comp is None:
+            raise SspError(
+                f"{doc.path}: {conn.label()}: {elem!r} is not an FMU component of the top-level "
+                "system (supported: connections between FMU components)"
+            )
+        _check_component(doc, comp)
+        cc = comp.connector(cname)
+        if cc is None:
+            raise SspError(f"{doc.path}: {conn.label()}: {elem!r} has no connector {cname!r}")
+        ends.append((comp.name, cc))
+    (a, ca), (b, cb) = ends
+    _check_connection(doc, conn, ca, cb, boundary=False)
+    kinds = (ca.kind, cb.kind)
+    if kinds == ("output", "input"):
+        return Link((a, ca.name), (b, cb.name), conn.factor, conn.offset, conn)
+    if kinds == ("input", "output"):
+        return Link((b, cb.name), (a, ca.name), conn.factor, conn.offset, conn)
+    raise SspError(
+        f"{doc.path}: {conn.label()}: connects kind={ca.kind!r} to kind={cb.kind!r} "
+        "(supported: an output connector to an input connector)"
+    )
+
+
 def resolve_mapping(
     doc: SspDocument,
     inputs: tuple[str, ...],
     outputs: tuple[str, ...],
     states: tuple[str, ...] = (),
 ) -> PlantMapping:
-    """Resolve a follower's mapped connectors in ``doc`` (see the module docstring)."""
-    m = PlantMapping(
-        doc=doc,
-        inputs=tuple(_resolve(doc, n, "input") for n in inputs),
-        outputs=tuple(_resolve(doc, n, "output") for n in outputs),
-        states=tuple(_resolve(doc, n, "output") for n in states),
+    """Resolve a follower's mapped connectors in ``doc`` (see the module docstring).
+
+    The plant is every component a mapped connector reaches and every component connected
+    to one of those (transitively) by a connection between two components.
+    """
+    ins = tuple(_resolve(doc, n, "input") for n in inputs)
+    outs = tuple(_resolve(doc, n, "output") for n in outputs)
+    sts = tuple(_resolve(doc, n, "output") for n in states)
+    system = doc.system
+    used = {e.component.name for e in ins + outs + sts}
+    internal = [c for c in system.connections if c.start_element and c.end_element]
+    grown = True
+    while grown:
+        grown = False
+        for c in internal:
+            a, b = c.start_element, c.end_element
+            if (a in used) != (b in used):
+                used.add(a if b in used else b)  # type: ignore[arg-type]
+                grown = True
+    links = tuple(_link(doc, c) for c in internal if c.start_element in used)
+    mapped = set(inputs)
+    for c in system.connections:
+        for here, other in (
+            ((c.start_element, c.start_connector), (c.end_element, c.end_connector)),
+            ((c.end_element, c.end_connector), (c.start_element, c.start_connector)),
+        ):
+            sc = system.connector(here[1]) if here[0] is None else None
+            if (
+                sc is not None
+                and other[0] in used
+                and sc.kind in ("input", "inout")
+                and sc.name not in mapped
+            ):
+                raise SspError(
+                    f"{doc.path}: {c.label()}: the system input {sc.name!r} drives "
+                    f"{other[0]}.{other[1]} of the plant but is not one of its inputs "
+                    "(supported: map every system input that reaches the plant in inputs)"
+                )
+    comps = tuple(c for c in system.components if c.name in used)
+    return PlantMapping(doc, ins, outs, sts, comps, links)
+
+
+def _plant_system(mp: PlantMapping, paths: dict[str, str]) -> Any:
+    """The :class:`~bipform.orchestrator.plants.system.PlantSystem` of a mapping (checks it)."""
+    from ..plants.system import (
+        AlgebraicLoopError,
+        Component,
+        Connection,
+        PlantSystem,
+        PlantSystemError,
+        Port,
     )
-    comps = m.components
-    if len(comps) > 1:
-        names = ", ".join(c.name for c in comps)
-        raise SspError(
-            f"{doc.where(f'System {doc.system.name!r}')}: the mapped connectors reach "
-            f"{len(comps)} components ({names}) (supported: one FMU component per follower; "
-            "a plant of several FMUs needs the plant system model)"
+
+    doc = mp.doc
+    comps = []
+    for c in mp.components:
+        try:
+            comps.append(
+                Component(
+                    name=c.name,
+                    path=paths[c.name],
+                    parameters=tuple((p.name, float(p.value)) for p in c.parameters),
+                )
+            )
+        except PlantSystemError as exc:
+            raise SspError(f"{doc.where(f'Component {c.name!r}', c.line)}: {exc}") from None
+    try:
+        return PlantSystem(
+            components=tuple(comps),
+            connections=tuple(
+                Connection(Port(*lk.src), Port(*lk.dst), lk.factor, lk.offset) for lk in mp.links
+            ),
+            inputs=tuple(Port(e.component.name, e.connector.name) for e in mp.inputs),
+            outputs=tuple(Port(e.component.name, e.connector.name) for e in mp.outputs),
+            states=tuple(Port(e.component.name, e.connector.name) for e in mp.states),
         )
-    return m
+    except AlgebraicLoopError as exc:
+        raise SspError(
+            f"{doc.where('Connections')}: {exc} (supported: connections without algebraic "
+            "loops; bipform steps the components one after the other)"
+        ) from None
+    except PlantSystemError as exc:
+        raise SspError(f"{doc.where('Connections')}: {exc}") from None
 
 
 def extract_fmu(doc: SspDocument, comp: SspComponent, cache: Path | None = None) -> Path:
@@ -284,19 +411,38 @@ def plant_fmu_table(ssp: str | Path, table: Mapping[str, Any], *, where: str) ->
     )
     if not mp.components:
         raise SspError(f"{where}: no connector mapped (inputs and outputs are empty)")
-    comp = mp.components[0]
-    params: dict[str, Any] = {p.name: float(p.value) for p in comp.parameters}
-    own = table.get("parameters", {})
-    if isinstance(own, Mapping):
-        params.update(own)
     out: dict[str, Any] = {
         k: v for k, v in table.items() if k not in ("ssp", "inputs", "outputs", "states")
     }
+    own = table.get("parameters", {})
+    if len(mp.components) == 1 and not mp.links:
+        comp = mp.components[0]
+        params: dict[str, Any] = {p.name: float(p.value) for p in comp.parameters}
+        if isinstance(own, Mapping):
+            params.update(own)
+        out.update(
+            path=str(extract_fmu(doc, comp)),
+            inputs=[e.connector.name for e in mp.inputs],
+            outputs=[e.connector.name for e in mp.outputs],
+            states=[e.connector.name for e in mp.states],
+            parameters=params,
+        )
+        return out
+    paths = {c.name: str(extract_fmu(doc, c)) for c in mp.components}
+    system = _plant_system(mp, paths)
     out.update(
-        path=str(extract_fmu(doc, comp)),
-        inputs=[e.connector.name for e in mp.inputs],
-        outputs=[e.connector.name for e in mp.outputs],
-        states=[e.connector.name for e in mp.states],
-        parameters=params,
+        components=[
+            {"name": c.name, "path": c.path, "parameters": dict(c.parameters)}
+            for c in system.components
+        ],
+        connections=[
+            {"from": str(c.src), "to": str(c.dst), "factor": c.factor, "offset": c.offset}
+            for c in system.connections
+        ],
+        inputs=[str(p) for p in system.inputs],
+        outputs=[str(p) for p in system.outputs],
+        states=[str(p) for p in system.states],
     )
+    if own:
+        out["parameters"] = own
     return out
