@@ -69,7 +69,7 @@ def _import_text(comps, ssp_name: str, *, text: str | None = None) -> str:
     for c in comps[1:]:
         line = f'name = "{c.name}"'
         assert line in text
-        q = lambda names: "[" + ", ".join(f'"{s}"' for s, _ in names) + "]"  # noqa: E731
+        q = lambda names: "[" + ", ".join(f'"{s}"' for s, *_ in names) + "]"  # noqa: E731
         plant = (
             f'plant = {{ ssp = "{ssp_name}", inputs = {q(c.inputs)}, outputs = {q(c.outputs)}, '
             f'states = {q(c.states)}, model = "given" }}'
@@ -107,7 +107,7 @@ def test_export_is_schema_valid_and_fmpy_reads_it(paper, tmp_path, fmi):
     # one system connector per u, y, x element, named after the participant
     want = []
     for c in comps:
-        want += [s for s, _ in c.inputs + c.outputs + c.states]
+        want += [s for s, *_ in c.connectors]
     assert [c.name for c in ssd.system.connectors] == want
     v1 = paper.followers[0]
     assert [c.name for c in ssd.system.connectors if c.name.startswith("vehicle1_u")] == [
@@ -166,12 +166,12 @@ def test_libcosim_steps_the_export_bit_identical_to_bipforms_plants(paper, expor
             us = [np.zeros(0)] + [rng.normal(size=f.m) for f in paper.followers]
             for c, u in zip(comps, us):
                 if len(u):
-                    vrs = [refs[c.name][var] for _, var in c.inputs]
+                    vrs = [refs[comp][var] for _, comp, var in c.inputs]
                     assert manip.slave_real_values(index[c.name], vrs, [float(v) for v in u])
             assert ex.step(1)
             row_c, row_o = [], []
             for c, p, u in zip(comps, plants, us):
-                vrs = [refs[c.name][var] for _, var in c.outputs + c.states]
+                vrs = [refs[c.name][var] for _, _, var in c.outputs + c.states]
                 row_c.append(np.array(observer.last_real_values(index[c.name], vrs)))
                 p.set_inputs(u)
                 p.do_step(k)
@@ -738,6 +738,32 @@ def test_toml_and_ssp_plant_systems_give_bit_identical_runs(paper, tmp_path):
     assert ra.status == rb.status == "ok", (ra.error, rb.error)
     for key in ("x", "y", "u", "eta", "e"):
         assert np.array_equal(stacked(a.records, key), stacked(b.records, key)), key
+    # the TOML system exported to SSP and imported back: the same run again
+    _, parts = export_ssp(sc_t, tmp_path / "exported.ssp")
+    v1 = parts[1]
+    assert [c.name for c in v1.components] == ["vehicle1_act", "vehicle1_body"]
+    assert v1.links == (
+        ("vehicle1_act", "y[1]", "vehicle1_body", "u[1]", 0.5, 0.0),
+        ("vehicle1_act", "y[2]", "vehicle1_body", "u[2]", 0.5, 0.0),
+    )
+    from fmpy.ssp.ssd import read_ssd
+
+    read_ssd(str(tmp_path / "exported.ssp"), validate=True)
+    q = lambda names: "[" + ", ".join(f'"{s}"' for s, *_ in names) + "]"  # noqa: E731
+    back = _with_vehicle1(
+        model + f'plant = {{ ssp = "exported.ssp", inputs = {q(v1.inputs)}, '
+        f'outputs = {q(v1.outputs)}, states = {q(v1.states)}, model = "given" }}'
+    )
+    sc_b = loads_scenario(back, source="back.toml", base=tmp_path)
+    assert [c.name for c in sc_b.followers[0].fmu.system.components] == [
+        "vehicle1_act",
+        "vehicle1_body",
+    ]
+    c = Recorder()
+    rc = run(sc_b, observers=[c], steps=K, fmu_dir=tmp_path / "b")
+    assert rc.status == "ok", rc.error
+    for key in ("x", "y", "u", "eta", "e"):
+        assert np.array_equal(stacked(a.records, key), stacked(c.records, key)), key
     tr = simulate(sc_s, design(sc_s, "state"), K)
     y = stacked(b.records, "y")
     assert np.max(np.abs(y - tr.y.reshape(K, -1))) <= 1e-9 * max(1.0, np.max(np.abs(y)))

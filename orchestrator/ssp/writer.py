@@ -39,7 +39,14 @@ from ...agents.control.model import Scenario
 from ...errors import BipformError
 from .parser import FMU_TYPE, NS, SSD_NAME, SspError, validate_xml
 
-__all__ = ["ExportedComponent", "export_ssp", "export_main", "connector_name", "VARIANT_SSD"]
+__all__ = [
+    "ExportedComponent",
+    "ExportedParticipant",
+    "export_ssp",
+    "export_main",
+    "connector_name",
+    "VARIANT_SSD",
+]
 
 #: the variant SSD without system connectors (see the module docstring)
 VARIANT_SSD = "ComponentsOnly.ssd"
@@ -49,17 +56,36 @@ _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 @dataclass(frozen=True)
 class ExportedComponent:
-    """One component of an exported system and its system connectors, in u, y, x order.
+    """One FMU component of an exported system.
 
-    ``inputs`` / ``outputs`` / ``states``: (system connector, FMU variable) pairs.
+    ``connectors``: (FMU variable, kind) in order; ``parameters``: its start values.
     """
 
     name: str
     source: str
-    inputs: tuple[tuple[str, str], ...]
-    outputs: tuple[tuple[str, str], ...]
-    states: tuple[tuple[str, str], ...]
+    connectors: tuple[tuple[str, str], ...]
     parameters: tuple[tuple[str, float], ...]
+
+
+@dataclass(frozen=True)
+class ExportedParticipant:
+    """The leader or one follower: its system connectors, in u, y, x order.
+
+    ``inputs`` / ``outputs`` / ``states``: (system connector, component, FMU variable);
+    ``links``: connections inside a follower's plant system,
+    (src component, variable, dst component, variable, factor, offset).
+    """
+
+    name: str
+    components: tuple[ExportedComponent, ...]
+    inputs: tuple[tuple[str, str, str], ...]
+    outputs: tuple[tuple[str, str, str], ...]
+    states: tuple[tuple[str, str, str], ...]
+    links: tuple[tuple[str, str, str, str, float, float], ...] = ()
+
+    @property
+    def connectors(self) -> tuple[tuple[str, str, str], ...]:
+        return self.inputs + self.outputs + self.states
 
 
 def connector_name(participant: str, role: str, j: int) -> str:
@@ -67,7 +93,7 @@ def connector_name(participant: str, role: str, j: int) -> str:
     return f"{participant}_{role}{j}"
 
 
-def _elements(md, role: str, count: int) -> list[str]:
+def _elements(role: str, count: int) -> list[str]:
     """The FMU's names of the ``count`` elements of u / y / x (FMI 3: ``u[1]`` of array u)."""
     return [f"{role}[{j}]" for j in range(1, count + 1)]
 
@@ -84,53 +110,122 @@ def _start_parameters(md) -> list[tuple[str, float]]:
     return out
 
 
+def _connectors(md, used: Sequence[tuple[str, str]]) -> tuple[tuple[str, str], ...]:
+    """(variable, kind) of the used variables, kinds from the FMU's causality."""
+    by_name = {v.name: v for v in md.modelVariables}
+    out: dict[str, str] = {}
+    for var, kind in used:
+        v = by_name.get(var)
+        causality = v.causality if v is not None else kind
+        out.setdefault(var, causality if causality in ("input", "output") else kind)
+    return tuple(out.items())
+
+
 def _plan(
     scenario: Scenario, fmu_dir: Path, fmi_version: int
-) -> list[tuple[ExportedComponent, Path]]:
+) -> tuple[list[ExportedParticipant], dict[str, Path]]:
     import fmpy
 
     from ..master import build_plants
 
     parts = build_plants(scenario, fmu_dir, fmi_version=fmi_version)
     paths = {info.participant: Path(info.path) for info in parts.fmus}
+    sources: dict[str, Path] = {}
     plan = []
     ld = scenario.leader
-    rows: list[tuple[str, int, int, int, object]] = [("leader", 0, ld.p, ld.h, None)]
-    for f in scenario.followers:
-        rows.append((f.name, f.m, f.p, f.n, f.fmu))
     seen: set[str] = set()
-    for name, m, p, n, ref in rows:
-        path = paths[name]
-        md = fmpy.read_model_description(str(path), validate=False)
-        if ref is None:
-            ins = _elements(md, "u", m)
-            outs = _elements(md, "y", p)
-            sts = _elements(md, "x", n)
-            params = _start_parameters(md)
-        else:
-            ins, outs, sts = list(ref.inputs), list(ref.outputs), list(ref.states)  # type: ignore[attr-defined]
-            params = list(ref.parameters)  # type: ignore[attr-defined]
-        comp = ExportedComponent(
-            name=name,
-            source=f"resources/{name}.fmu",
-            inputs=tuple((connector_name(name, "u", j), v) for j, v in enumerate(ins, 1)),
-            outputs=tuple((connector_name(name, "y", j), v) for j, v in enumerate(outs, 1)),
-            states=tuple((connector_name(name, "x", j), v) for j, v in enumerate(sts, 1)),
-            parameters=tuple(params),
+
+    def sys_conns(name, role, ports):
+        return tuple(
+            (connector_name(name, role, j), comp, var) for j, (comp, var) in enumerate(ports, 1)
         )
-        for sc, _ in comp.inputs + comp.outputs + comp.states:
+
+    for f in [None, *scenario.followers]:
+        name = "leader" if f is None else f.name
+        ref = None if f is None else f.fmu
+        comps: list[ExportedComponent] = []
+        links: tuple = ()
+        if ref is not None and ref.system is not None:
+            sysm = ref.system
+            extra: dict[str, list[tuple[str, float]]] = {}
+            for key, v in ref.parameters:
+                c, _, var = key.partition(".")
+                extra.setdefault(c, []).append((var, float(v)))
+            cname = {c.name: f"{name}_{c.name}" for c in sysm.components}
+            ins = [(cname[p.component], p.variable) for p in sysm.inputs]
+            outs = [(cname[p.component], p.variable) for p in sysm.outputs]
+            sts = [(cname[p.component], p.variable) for p in sysm.states]
+            links = tuple(
+                (
+                    cname[c.src.component],
+                    c.src.variable,
+                    cname[c.dst.component],
+                    c.dst.variable,
+                    c.factor,
+                    c.offset,
+                )
+                for c in sysm.connections
+            )
+            for c in sysm.components:
+                path = paths[f"{name}.{c.name}"]
+                md = fmpy.read_model_description(str(path), validate=False)
+                used = [(v, "input") for cc, v in ins if cc == cname[c.name]]
+                used += [(v, "output") for cc, v in outs + sts if cc == cname[c.name]]
+                used += [(lk[1], "output") for lk in links if lk[0] == cname[c.name]]
+                used += [(lk[3], "input") for lk in links if lk[2] == cname[c.name]]
+                comps.append(
+                    ExportedComponent(
+                        name=cname[c.name],
+                        source=f"resources/{cname[c.name]}.fmu",
+                        connectors=_connectors(md, used),
+                        parameters=tuple(c.parameters) + tuple(extra.get(c.name, ())),
+                    )
+                )
+                sources[cname[c.name]] = path
+        else:
+            path = paths[name]
+            md = fmpy.read_model_description(str(path), validate=False)
+            if ref is None:
+                m, p, n = (0, ld.p, ld.h) if f is None else (f.m, f.p, f.n)
+                vins, vouts, vsts = _elements("u", m), _elements("y", p), _elements("x", n)
+                params = _start_parameters(md)
+            else:
+                vins, vouts, vsts = list(ref.inputs), list(ref.outputs), list(ref.states)
+                params = list(ref.parameters)
+            ins = [(name, v) for v in vins]
+            outs = [(name, v) for v in vouts]
+            sts = [(name, v) for v in vsts]
+            used = [(v, "input") for v in vins] + [(v, "output") for v in vouts + vsts]
+            comps.append(
+                ExportedComponent(
+                    name=name,
+                    source=f"resources/{name}.fmu",
+                    connectors=_connectors(md, used),
+                    parameters=tuple(params),
+                )
+            )
+            sources[name] = path
+        part = ExportedParticipant(
+            name=name,
+            components=tuple(comps),
+            inputs=sys_conns(name, "u", ins),
+            outputs=sys_conns(name, "y", outs),
+            states=sys_conns(name, "x", sts),
+            links=links,
+        )
+        for sc in [c[0] for c in part.connectors] + [c.name for c in comps]:
             if sc in seen:
                 raise SspError(
-                    f"{scenario.source or scenario.name}: system connector {sc!r} would be "
-                    "written twice (two participants' names collide); rename a follower"
+                    f"{scenario.source or scenario.name}: the name {sc!r} would be written "
+                    "twice in the SSD (two participants' names collide); rename a follower"
                 )
             seen.add(sc)
-        plan.append((comp, path))
-    return plan
+        plan.append(part)
+    return plan, sources
 
 
 def _ssd_xml(
-    scenario: Scenario, comps: Sequence[ExportedComponent], *, system_connectors: bool = True
+    scenario: Scenario, parts: Sequence[ExportedParticipant], *, system_connectors: bool = True
 ) -> bytes:
     from lxml import etree
 
@@ -148,7 +243,7 @@ def _ssd_xml(
         root,
         E["ssd"] + "System",
         name="plants",
-        description=f"the plants of {scenario.name}: the leader and {len(comps) - 1} followers",
+        description=f"the plants of {scenario.name}: the leader and {len(parts) - 1} followers",
     )
 
     def connector(parent, name: str, kind: str) -> None:
@@ -157,56 +252,59 @@ def _ssd_xml(
 
     if system_connectors:
         sys_conns = etree.SubElement(system, E["ssd"] + "Connectors")
-        for comp in comps:
-            for sc, _ in comp.inputs:
+        for part in parts:
+            for sc, _, _ in part.inputs:
                 connector(sys_conns, sc, "input")
-            for sc, _ in comp.outputs + comp.states:
+            for sc, _, _ in part.outputs + part.states:
                 connector(sys_conns, sc, "output")
     elements = etree.SubElement(system, E["ssd"] + "Elements")
-    for comp in comps:
-        ce = etree.SubElement(
-            elements,
-            E["ssd"] + "Component",
-            name=comp.name,
-            type=FMU_TYPE,
-            source=comp.source,
-            implementation="CoSimulation",
-        )
-        cc = etree.SubElement(ce, E["ssd"] + "Connectors")
-        for _, var in comp.inputs:
-            connector(cc, var, "input")
-        for _, var in comp.outputs + comp.states:
-            connector(cc, var, "output")
-        if comp.parameters:
-            pb = etree.SubElement(
-                etree.SubElement(ce, E["ssd"] + "ParameterBindings"), E["ssd"] + "ParameterBinding"
+    for part in parts:
+        for comp in part.components:
+            ce = etree.SubElement(
+                elements,
+                E["ssd"] + "Component",
+                name=comp.name,
+                type=FMU_TYPE,
+                source=comp.source,
+                implementation="CoSimulation",
             )
-            pv = etree.SubElement(pb, E["ssd"] + "ParameterValues")
-            ps = etree.SubElement(
-                pv, E["ssv"] + "ParameterSet", version="1.0", name=f"{comp.name} start values"
-            )
-            params = etree.SubElement(ps, E["ssv"] + "Parameters")
-            for pname, value in comp.parameters:
-                pe = etree.SubElement(params, E["ssv"] + "Parameter", name=pname)
-                etree.SubElement(pe, E["ssv"] + "Real", value=repr(float(value)))
-    if system_connectors:
-        conns = etree.SubElement(system, E["ssd"] + "Connections")
-        for comp in comps:
-            for sc, var in comp.inputs:
-                etree.SubElement(
-                    conns,
-                    E["ssd"] + "Connection",
-                    startConnector=sc,
-                    endElement=comp.name,
-                    endConnector=var,
+            cc = etree.SubElement(ce, E["ssd"] + "Connectors")
+            for var, kind in comp.connectors:
+                connector(cc, var, kind)
+            if comp.parameters:
+                pb = etree.SubElement(
+                    etree.SubElement(ce, E["ssd"] + "ParameterBindings"),
+                    E["ssd"] + "ParameterBinding",
                 )
-            for sc, var in comp.outputs + comp.states:
+                pv = etree.SubElement(pb, E["ssd"] + "ParameterValues")
+                ps = etree.SubElement(
+                    pv, E["ssv"] + "ParameterSet", version="1.0", name=f"{comp.name} start values"
+                )
+                params = etree.SubElement(ps, E["ssv"] + "Parameters")
+                for pname, value in comp.parameters:
+                    pe = etree.SubElement(params, E["ssv"] + "Parameter", name=pname)
+                    etree.SubElement(pe, E["ssv"] + "Real", value=repr(float(value)))
+    rows: list[tuple[str | None, str, str | None, str, tuple[float, float] | None]] = []
+    for part in parts:
+        if system_connectors:
+            rows += [(None, sc, comp, var, None) for sc, comp, var in part.inputs]
+            rows += [(comp, var, None, sc, None) for sc, comp, var in part.outputs + part.states]
+        rows += [(a, av, b, bv, (fa, off)) for a, av, b, bv, fa, off in part.links]
+    if rows:
+        conns = etree.SubElement(system, E["ssd"] + "Connections")
+        for a, av, b, bv, lt in rows:
+            attrs = {"startConnector": av, "endConnector": bv}
+            if a is not None:
+                attrs["startElement"] = a
+            if b is not None:
+                attrs["endElement"] = b
+            ce = etree.SubElement(conns, E["ssd"] + "Connection", **attrs)
+            if lt is not None and lt != (1.0, 0.0):
                 etree.SubElement(
-                    conns,
-                    E["ssd"] + "Connection",
-                    startElement=comp.name,
-                    startConnector=var,
-                    endConnector=sc,
+                    ce,
+                    E["ssc"] + "LinearTransformation",
+                    factor=repr(float(lt[0])),
+                    offset=repr(float(lt[1])),
                 )
     etree.SubElement(
         root,
@@ -222,30 +320,30 @@ def _ssd_xml(
 
 def export_ssp(
     scenario: Scenario, out: str | Path, *, fmi_version: int = 2
-) -> tuple[Path, tuple[ExportedComponent, ...]]:
+) -> tuple[Path, tuple[ExportedParticipant, ...]]:
     """Write the scenario's plants as an SSP 1.0 archive at ``out`` (see the module docstring).
 
-    Returns the written path and the components (with their system connectors).
+    Returns the written path and the participants (with their system connectors).
     The FMUs are built (or taken from the FMU cache) as ``bipform run`` builds them.
     """
     if fmi_version not in (2, 3):
         raise SspError(f"--fmi: expected 2 or 3, got {fmi_version!r}")
     out = Path(out)
     with tempfile.TemporaryDirectory(prefix="bipform-ssp-") as tmp:
-        plan = _plan(scenario, Path(tmp), fmi_version)
-        comps = [c for c, _ in plan]
-        xml = _ssd_xml(scenario, comps)
-        variant = _ssd_xml(scenario, comps, system_connectors=False)
+        parts, sources = _plan(scenario, Path(tmp), fmi_version)
+        xml = _ssd_xml(scenario, parts)
+        variant = _ssd_xml(scenario, parts, system_connectors=False)
         out.parent.mkdir(parents=True, exist_ok=True)
-        part = out.with_name(out.name + ".part")
-        with zipfile.ZipFile(part, "w", zipfile.ZIP_DEFLATED) as zf:
+        part_file = out.with_name(out.name + ".part")
+        with zipfile.ZipFile(part_file, "w", zipfile.ZIP_DEFLATED) as zf:
             zf.writestr(zipfile.ZipInfo(SSD_NAME, _ZIP_DATE), xml, zipfile.ZIP_DEFLATED)
             zf.writestr(zipfile.ZipInfo(VARIANT_SSD, _ZIP_DATE), variant, zipfile.ZIP_DEFLATED)
-            for comp, path in plan:
-                info = zipfile.ZipInfo(comp.source, _ZIP_DATE)
-                zf.writestr(info, path.read_bytes(), zipfile.ZIP_STORED)
-        part.replace(out)
-    return out, tuple(comps)
+            for p in parts:
+                for comp in p.components:
+                    info = zipfile.ZipInfo(comp.source, _ZIP_DATE)
+                    zf.writestr(info, sources[comp.name].read_bytes(), zipfile.ZIP_STORED)
+        part_file.replace(out)
+    return out, tuple(parts)
 
 
 def export_main(argv: Sequence[str] | None = None) -> int:
@@ -270,13 +368,14 @@ def export_main(argv: Sequence[str] | None = None) -> int:
     except (BipformError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    n_conn = sum(len(c.inputs) + len(c.outputs) + len(c.states) for c in comps)
+    n_conn = sum(len(p.connectors) for p in comps)
+    n_comp = sum(len(p.components) for p in comps)
     print(
-        f"wrote {path}: SSP 1.0, {len(comps)} components (FMI {args.fmi}), "
-        f"{n_conn} system connectors"
+        f"wrote {path}: SSP 1.0, {n_comp} components (FMI {args.fmi}), {n_conn} system connectors"
     )
-    for c in comps:
-        ins = ", ".join(s for s, _ in c.inputs) or "-"
-        outs = ", ".join(s for s, _ in c.outputs)
-        print(f"  {c.name:<12} {c.source}  u: {ins}  y: {outs}")
+    for p in comps:
+        ins = ", ".join(s for s, _, _ in p.inputs) or "-"
+        outs = ", ".join(s for s, _, _ in p.outputs)
+        srcs = ", ".join(c.source for c in p.components)
+        print(f"  {p.name:<12} {srcs}  u: {ins}  y: {outs}")
     return 0
