@@ -817,3 +817,29 @@ def test_reader_errors(tmp_path):
         zf.writestr("SystemStructure.ssd", "<a>")
     with pytest.raises(SspError, match="not well-formed XML"):
         read_ssp(bad)
+
+
+def test_plant_tables_follow_the_json_schema(exported):
+    import json
+
+    import tomllib
+
+    jsonschema = pytest.importorskip("jsonschema")
+    schema = json.loads((SPECS / "scenario.schema.json").read_text())
+    v = jsonschema.Draft202012Validator(schema)
+    _, comps = exported
+    text = _import_text(comps, "plants.ssp")
+    assert list(v.iter_errors(tomllib.loads(text))) == []
+    head, _, tail = text.replace('model = "given" }', 'model = "identify" }').partition(
+        "[[followers]]"
+    )
+    for key in ("A", "B", "C", "D", "x0"):  # an identified plant has no model in the spec
+        tail = re.sub(rf"\n{key} = [^\n]*", "", tail)
+    identify = head + "[[followers]]" + tail
+    assert list(v.iter_errors(tomllib.loads(identify))) == []
+    bad = text.replace(
+        'plant = { ssp = "plants.ssp", ', 'plant = { ssp = "plants.ssp", fmu = 1, ', 1
+    )
+    assert any("fmu" in e.message for e in v.iter_errors(tomllib.loads(bad)))
+    no_model = re.sub(r"\nA = [^\n]*", "", text, count=1)  # model "given" needs A
+    assert list(v.iter_errors(tomllib.loads(no_model)))

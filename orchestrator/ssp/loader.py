@@ -62,6 +62,7 @@ PLANT_KEYS = {
     "u_op",
     "max_fit_error",
     "identify_steps",
+    "y_op",
 }
 _SUPPORTED_IMPL = ("any", "CoSimulation")
 
