@@ -843,3 +843,22 @@ def test_plant_tables_follow_the_json_schema(exported):
     assert any("fmu" in e.message for e in v.iter_errors(tomllib.loads(bad)))
     no_model = re.sub(r"\nA = [^\n]*", "", text, count=1)  # model "given" needs A
     assert list(v.iter_errors(tomllib.loads(no_model)))
+
+
+def test_fmi3_export_is_refused_on_import_by_name(paper, tmp_path):
+    """FMI 3 plants export u[1] element connectors; importing them back is refused clearly."""
+    _, comps = export_ssp(paper, tmp_path / "plants3.ssp", fmi_version=3)
+    with pytest.raises(SpecError) as exc:
+        loads_scenario(_import_text(comps, "plants3.ssp"), source="s.toml", base=tmp_path)
+    msg = str(exc.value)
+    assert "plants3.ssp: SystemStructure.ssd" in msg and "Component 'vehicle1'" in msg
+    assert "element of the FMI 3.0 array" in msg and "supported: scalar variables" in msg
+
+
+def test_connector_that_is_no_fmu_variable_is_named(paper, tmp_path):
+    ssd = _ssd_variant('name="y[2]" kind="output"', 'name="pos_y" kind="output"').replace(
+        'startConnector="y[2]" endConnector="py"', 'startConnector="pos_y" endConnector="py"'
+    )
+    _handmade_ssp(tmp_path, paper.followers[0], ssd=ssd)
+    with pytest.raises(SpecError, match=r"Component 'body' Connector 'pos_y'.*no variable 'pos_y'"):
+        loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)

@@ -387,6 +387,42 @@ def extract_fmu(doc: SspDocument, comp: SspComponent, cache: Path | None = None)
     return out
 
 
+def _check_variables(doc: SspDocument, mp: PlantMapping, paths: dict[str, str]) -> None:
+    """Every connector the plant uses is a variable of its component's FMU."""
+    import fmpy
+
+    used: dict[str, set[str]] = {}
+    for e in mp.inputs + mp.outputs + mp.states:
+        used.setdefault(e.component.name, set()).add(e.connector.name)
+    for lk in mp.links:
+        used.setdefault(lk.src[0], set()).add(lk.src[1])
+        used.setdefault(lk.dst[0], set()).add(lk.dst[1])
+    for comp in mp.components:
+        try:
+            md = fmpy.read_model_description(paths[comp.name], validate=False)
+        except Exception as exc:  # noqa: BLE001 - fmpy raises bare Exception types
+            raise SspError(
+                f"{doc.where(f'Component {comp.name!r}', comp.line)}: {comp.source} is not a "
+                f"readable FMU: {exc}"
+            ) from None
+        by_name = {v.name: v for v in md.modelVariables}
+        for name in sorted(used.get(comp.name, ())):
+            if name in by_name:
+                continue
+            base = name.split("[", 1)[0]
+            v = by_name.get(base)
+            if v is not None and getattr(v, "dimensions", None):
+                raise SspError(
+                    f"{doc.where(f'Component {comp.name!r} Connector {name!r}', comp.line)}: an "
+                    f"element of the FMI {md.fmiVersion} array {base!r} (supported: scalar "
+                    "variables; FMI 3 array elements are not mapped from SSP yet)"
+                )
+            raise SspError(
+                f"{doc.where(f'Component {comp.name!r} Connector {name!r}', comp.line)}: "
+                f"{comp.source} has no variable {name!r}"
+            )
+
+
 def _names(table: Mapping, key: str, where: str) -> tuple[str, ...]:
     raw = table.get(key, [])
     if not isinstance(raw, list) or not all(isinstance(v, str) and v for v in raw):
@@ -416,20 +452,21 @@ def plant_fmu_table(ssp: str | Path, table: Mapping[str, Any], *, where: str) ->
         k: v for k, v in table.items() if k not in ("ssp", "inputs", "outputs", "states")
     }
     own = table.get("parameters", {})
+    paths = {c.name: str(extract_fmu(doc, c)) for c in mp.components}
+    _check_variables(doc, mp, paths)
     if len(mp.components) == 1 and not mp.links:
         comp = mp.components[0]
         params: dict[str, Any] = {p.name: float(p.value) for p in comp.parameters}
         if isinstance(own, Mapping):
             params.update(own)
         out.update(
-            path=str(extract_fmu(doc, comp)),
+            path=paths[comp.name],
             inputs=[e.connector.name for e in mp.inputs],
             outputs=[e.connector.name for e in mp.outputs],
             states=[e.connector.name for e in mp.states],
             parameters=params,
         )
         return out
-    paths = {c.name: str(extract_fmu(doc, c)) for c in mp.components}
     system = _plant_system(mp, paths)
     out.update(
         components=[
