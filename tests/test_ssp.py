@@ -862,3 +862,81 @@ def test_connector_that_is_no_fmu_variable_is_named(paper, tmp_path):
     _handmade_ssp(tmp_path, paper.followers[0], ssd=ssd)
     with pytest.raises(SpecError, match=r"Component 'body' Connector 'pos_y'.*no variable 'pos_y'"):
         loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)
+
+
+def test_libcosim_steps_an_exported_plant_system_like_bipform(paper, tmp_path):
+    """actuator -> (0.5 u + 0.25) -> body exported: libcosim applies the LinearTransformation
+    and steps the two FMUs bit for bit like bipform's SystemPlant; importing the export back
+    gives the same connections (factor and offset)."""
+    cosim = pytest.importorskip("libcosimpy.CosimExecution")
+    from bipform.orchestrator.plants.thirdparty import follower_plant
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimManipulator import CosimManipulator
+    from libcosimpy.CosimObserver import CosimObserver
+
+    log_output_level(CosimLogLevel.ERROR)
+    f = paper.followers[0]
+    A, B, C, D, x0 = _system_model(f)
+    _system_fmus(tmp_path, f)
+    x0_body = ", ".join(f'"x0[{i + 1}]" = {float(v)!r}' for i, v in enumerate(f.x0))
+    text = _with_vehicle1(
+        _model_toml(A, B, C, D, x0) + 'fmu = { components = [{ name = "act", path = "act.fmu" }, '
+        f'{{ name = "body", path = "body.fmu", parameters = {{ {x0_body} }} }}], '
+        'connections = [{ from = "act.y[1]", to = "body.u[1]", factor = 0.5, offset = 0.25 }, '
+        '{ from = "act.y[2]", to = "body.u[2]", factor = 0.5 }], '
+        'inputs = ["act.u[1]", "act.u[2]"], outputs = ["body.y[1]", "body.y[2]"], '
+        f'states = {_STATES}, model = "given" }}'
+    )
+    sc = loads_scenario(text, source="t.toml", base=tmp_path)
+    path, parts = export_ssp(sc, tmp_path / "e.ssp")
+    folder = tmp_path / "x"
+    with zipfile.ZipFile(path) as zf:
+        zf.extractall(folder)
+    ex = cosim.CosimExecution.from_ssp_file(
+        ssp_path=str(folder / VARIANT_SSD), step_size=round(paper.run.Ts * 1e9)
+    )
+    ob = CosimObserver.create_last_value()
+    ex.add_observer(ob)
+    manip = CosimManipulator.create_override()
+    ex.add_manipulator(manip)
+    idx = {s.name.decode(): s.index for s in ex.slave_infos()}
+    refs = {
+        c: {v.name.decode(): v.reference for v in ex.slave_variables(idx[c])}
+        for c in ("vehicle1_act", "vehicle1_body")
+    }
+    plant = follower_plant(sc.followers[0], paper.run.Ts)
+    plant.setup()
+    rng = np.random.default_rng(1)
+    got_c, got_b = [], []
+    try:
+        for k in range(30):
+            u = rng.normal(size=2)
+            act = refs["vehicle1_act"]
+            assert manip.slave_real_values(
+                idx["vehicle1_act"], [act["u[1]"], act["u[2]"]], [float(v) for v in u]
+            )
+            assert ex.step(1)
+            body = refs["vehicle1_body"]
+            got_c.append(
+                ob.last_real_values(idx["vehicle1_body"], [body[f"x[{i}]"] for i in range(1, 5)])
+            )
+            plant.set_inputs(u)
+            plant.do_step(k)
+            got_b.append(plant.get()[1][2:])  # state [xa; xv]: the body's part
+    finally:
+        plant.terminate()
+    Xc, Xb = np.array(got_c), np.array(got_b)
+    assert np.max(np.abs(Xb[:, 2:])) > 0.1  # the inputs and the offset moved the body
+    assert np.array_equal(Xc, Xb), f"max difference {np.max(np.abs(Xc - Xb))}"
+    q = lambda names: "[" + ", ".join(f'"{s}"' for s, *_ in names) + "]"  # noqa: E731
+    v1 = parts[1]
+    back = _with_vehicle1(
+        _model_toml(A, B, C, D, x0)
+        + f'plant = {{ ssp = "e.ssp", inputs = {q(v1.inputs)}, outputs = {q(v1.outputs)}, '
+        f'states = {q(v1.states)}, model = "given" }}'
+    )
+    sysb = loads_scenario(back, source="b.toml", base=tmp_path).followers[0].fmu.system
+    assert [(str(c.src), str(c.dst), c.factor, c.offset) for c in sysb.connections] == [
+        ("vehicle1_act.y[1]", "vehicle1_body.u[1]", 0.5, 0.25),
+        ("vehicle1_act.y[2]", "vehicle1_body.u[2]", 0.5, 0.0),
+    ]
