@@ -618,6 +618,11 @@ def _plant_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
         raise cx.fail(f"{path}.ssp", f"expected the .ssp file path, got {_kind(spath)}")
     if cx.base is not None and not Path(spath).is_absolute():
         spath = str((cx.base / spath).resolve())
+    if not Path(spath).exists():
+        # like a missing fmu.path, a missing archive fails when the plants are built (a log's
+        # embedded spec is parsed for verification where the archive is not)
+        raw = {k: v for k, v in obj.items() if k != "ssp"}
+        return _fmu_ref(cx, {**raw, "path": spath}, path, p)
     try:
         table = plant_fmu_table(spath, obj, where=path)
     except SspError as exc:

@@ -940,3 +940,16 @@ def test_libcosim_steps_an_exported_plant_system_like_bipform(paper, tmp_path):
         ("vehicle1_act.y[1]", "vehicle1_body.u[1]", 0.5, 0.25),
         ("vehicle1_act.y[2]", "vehicle1_body.u[2]", 0.5, 0.0),
     ]
+
+
+def test_missing_archive_fails_when_the_plants_are_built(paper, exported, tmp_path):
+    """A log's embedded spec parses where the .ssp is not (verify needs only the spec); a
+    run fails naming the missing archive."""
+    _, comps = exported
+    sc = loads_scenario(_import_text(comps, "plants.ssp"), source="s.toml", base=tmp_path)
+    ref = sc.followers[0].fmu
+    assert ref.path == str(tmp_path / "plants.ssp") and ref.inputs == ("vehicle1_u1", "vehicle1_u2")
+    from bipform.errors import BipformError
+
+    with pytest.raises(BipformError, match=r"follower vehicle1: FMU file not found: .*plants\.ssp"):
+        run(sc, steps=2, fmu_dir=tmp_path / "f")
