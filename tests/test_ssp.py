@@ -953,3 +953,33 @@ def test_missing_archive_fails_when_the_plants_are_built(paper, exported, tmp_pa
 
     with pytest.raises(BipformError, match=r"follower vehicle1: FMU file not found: .*plants\.ssp"):
         run(sc, steps=2, fmu_dir=tmp_path / "f")
+
+
+def test_system_level_binding_with_prefix_overrides_the_component(paper, tmp_path):
+    """A system binding with prefix="body." targets the component; the higher level wins."""
+    f = paper.followers[0]
+    x0 = "\n".join(_param(f"x0[{i + 1}]", 9.0) for i in range(f.n))  # wrong, overridden
+    system_set = (
+        '<ssd:ParameterBindings><ssd:ParameterBinding prefix="body."><ssd:ParameterValues>'
+        '<ssv:ParameterSet version="1.0" name="system"><ssv:Parameters>'
+        + "".join(_param(f"x0[{i + 1}]", float(v)) for i, v in enumerate(f.x0))
+        + "</ssv:Parameters></ssv:ParameterSet></ssd:ParameterValues></ssd:ParameterBinding>"
+        "</ssd:ParameterBindings>\n    <ssd:Elements>"
+    )
+    ssd = (
+        _OMS_SSD.replace("{inline}", x0)
+        .replace("{transform}", "/>")
+        .replace("<ssd:Elements>", system_set, 1)
+    )
+    _handmade_ssp(tmp_path, f, ssd=ssd)
+    sc = loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)
+    params = sc.followers[0].fmu.parameters
+    assert [v for k, v in params if k == "x0[1]"] == [f.x0[0]]  # the last binding wins
+    a, b = Recorder(), Recorder()
+    assert run(paper, observers=[a], steps=20, fmu_dir=tmp_path / "a").status == "ok"
+    assert run(sc, observers=[b], steps=20, fmu_dir=tmp_path / "b").status == "ok"
+    assert np.array_equal(stacked(a.records, "x"), stacked(b.records, "x"))
+    bad = ssd.replace('prefix="body."', 'prefix="wheel."')
+    _handmade_ssp(tmp_path, f, ssd=bad)
+    with pytest.raises(SpecError, match=r"parameter 'wheel.x0\[1\]' names no component"):
+        loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)

@@ -48,7 +48,14 @@ from .parser import (
     read_ssp,
 )
 
-__all__ = ["PlantMapping", "resolve_mapping", "plant_fmu_table", "PLANT_KEYS", "extract_fmu"]
+__all__ = [
+    "PlantMapping",
+    "resolve_mapping",
+    "plant_fmu_table",
+    "component_parameters",
+    "PLANT_KEYS",
+    "extract_fmu",
+]
 
 #: the keys of a scenario's ``plant = {...}`` table
 PLANT_KEYS = {
@@ -343,7 +350,7 @@ def _plant_system(mp: PlantMapping, paths: dict[str, str]) -> Any:
                 Component(
                     name=c.name,
                     path=paths[c.name],
-                    parameters=tuple((p.name, float(p.value)) for p in c.parameters),
+                    parameters=tuple(component_parameters(doc, c)),
                 )
             )
         except PlantSystemError as exc:
@@ -385,6 +392,34 @@ def extract_fmu(doc: SspDocument, comp: SspComponent, cache: Path | None = None)
     part.write_bytes(data)
     part.replace(out)
     return out
+
+
+def component_parameters(doc: SspDocument, comp: SspComponent) -> list[tuple[str, float]]:
+    """The component's start values: its own bindings, then the system's bindings of
+    ``Component.variable`` names (the higher level applied last, so it wins)."""
+    out = [(p.name, float(p.value)) for p in comp.parameters]
+    for p in doc.system.parameters:
+        if p.type != "Real":
+            raise SspError(
+                f"{doc.where(f'System {doc.system.name!r}')}: parameter {p.name!r} is "
+                f"ssv:{p.type} (supported: ssv:Real parameter values)"
+            )
+        cname, dot, var = p.name.partition(".")
+        if dot and cname == comp.name:
+            out.append((var, float(p.value)))
+    return out
+
+
+def _check_system_parameters(doc: SspDocument) -> None:
+    names = {c.name for c in doc.system.components}
+    for p in doc.system.parameters:
+        cname, dot, var = p.name.partition(".")
+        if not dot or cname not in names or not var:
+            raise SspError(
+                f"{doc.where(f'System {doc.system.name!r} ParameterBindings')}: parameter "
+                f"{p.name!r} names no component's variable (supported: system-level values "
+                'named Component.variable, e.g. a binding with prefix="body.")'
+            )
 
 
 def _check_variables(doc: SspDocument, mp: PlantMapping, paths: dict[str, str]) -> None:
@@ -452,11 +487,12 @@ def plant_fmu_table(ssp: str | Path, table: Mapping[str, Any], *, where: str) ->
         k: v for k, v in table.items() if k not in ("ssp", "inputs", "outputs", "states")
     }
     own = table.get("parameters", {})
+    _check_system_parameters(doc)
     paths = {c.name: str(extract_fmu(doc, c)) for c in mp.components}
     _check_variables(doc, mp, paths)
     if len(mp.components) == 1 and not mp.links:
         comp = mp.components[0]
-        params: dict[str, Any] = {p.name: float(p.value) for p in comp.parameters}
+        params: dict[str, Any] = dict(component_parameters(doc, comp))
         if isinstance(own, Mapping):
             params.update(own)
         out.update(

@@ -91,8 +91,8 @@ class SspParameter:
 class SspComponent:
     """An ``ssd:Component``: an FMU (``source`` inside the archive) and its bindings.
 
-    ``parameters``: every binding's values in document order, the binding's ``prefix``
-    removed where it has one (a later value of the same name wins, as in SSP).
+    ``parameters``: every binding's values in document order, each name with its binding's
+    ``prefix`` prepended (a later value of the same name wins).
     ``mappings``: how many ``ssd:ParameterMapping`` elements its bindings carry.
     """
 
@@ -145,7 +145,8 @@ class SspSystem:
     """The top-level ``ssd:System``.
 
     ``subsystems`` / ``signal_dictionaries``: names of nested systems and signal dictionary
-    references among its elements (read, not supported by the loader).
+    references among its elements (read, not supported by the loader); ``parameters``: the
+    system's own bindings (hierarchical names ``Component.variable``, often by ``prefix``).
     """
 
     name: str
@@ -277,7 +278,7 @@ def _parameter_set(ps: Any, where: str) -> list[SspParameter]:
 
 
 def _bindings(el: Any, doc_path: str, zf: zipfile.ZipFile) -> tuple[list[SspParameter], int]:
-    """Every binding's parameter values (prefix removed) and the number of mappings."""
+    """Every binding's parameter values (prefix prepended) and the number of mappings."""
     params: list[SspParameter] = []
     mappings = 0
     for b in el.findall("ssd:ParameterBindings/ssd:ParameterBinding", namespaces=NS):
@@ -311,8 +312,7 @@ def _bindings(el: Any, doc_path: str, zf: zipfile.ZipFile) -> tuple[list[SspPara
                 )
         for p in sets:
             name = p.name
-            if prefix and name.startswith(prefix):
-                name = name[len(prefix) :]
+            name = prefix + name  # SSP: the prefix is prepended to every name of the source
             params.append(SspParameter(name=name, type=p.type, value=p.value, unit=p.unit))
     return params, mappings
 
