@@ -102,6 +102,8 @@ _FMU = {
     "components",
     "connections",
 }
+#: ``plant = { ssp = ... }``: the fmu table's mapping and model keys, the archive for the FMUs
+_PLANT = (_FMU - {"path", "components", "connections"}) | {"ssp"}
 _COMPONENT = {"name", "path", "parameters"}
 _CONNECTION = {"from", "to", "factor", "offset"}
 
@@ -609,10 +611,10 @@ def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
 def _plant_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
     """``plant = { ssp = "x.ssp", inputs, outputs, ... }``: a follower's plant from an SSP
     (:mod:`bipform.orchestrator.ssp.loader`), checked like the ``fmu`` table it maps to."""
-    from .ssp.loader import PLANT_KEYS, plant_fmu_table
+    from .ssp.loader import plant_fmu_table
     from .ssp.parser import SspError
 
-    cx.table(obj, path, PLANT_KEYS, {"ssp", "inputs", "outputs"})
+    cx.table(obj, path, _PLANT, {"ssp", "inputs", "outputs"})
     spath = obj["ssp"]
     if not isinstance(spath, str) or not spath:
         raise cx.fail(f"{path}.ssp", f"expected the .ssp file path, got {_kind(spath)}")

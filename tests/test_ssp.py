@@ -698,6 +698,36 @@ def _system_ssp(tmp_path, f, *, extra="", edit=None):
     return out
 
 
+def _toml_system(f, *, offset: float = 0.0) -> str:
+    """vehicle1 as actuator -> body in the TOML system form (model given)."""
+    A, B, C, D, x0 = _system_model(f)
+    x0_body = ", ".join(f'"x0[{i + 1}]" = {float(v)!r}' for i, v in enumerate(f.x0))
+    off = f", offset = {offset!r}" if offset else ""
+    return _with_vehicle1(
+        _model_toml(A, B, C, D, x0) + 'fmu = { components = [{ name = "act", path = "act.fmu" }, '
+        f'{{ name = "body", path = "body.fmu", parameters = {{ {x0_body} }} }}], '
+        f'connections = [{{ from = "act.y[1]", to = "body.u[1]", factor = 0.5{off} }}, '
+        '{ from = "act.y[2]", to = "body.u[2]", factor = 0.5 }], '
+        'inputs = ["act.u[1]", "act.u[2]"], outputs = ["body.y[1]", "body.y[2]"], '
+        f'states = {_STATES}, model = "given" }}'
+    )
+
+
+def _ssp_system(f, ssp: str, part=None) -> str:
+    """vehicle1 from an SSP: the hand-made one (ux, uy, ...) or an export's participant."""
+    A, B, C, D, x0 = _system_model(f)
+    if part is None:
+        mapping = f'inputs = ["ux", "uy"], outputs = ["px", "py"], states = {_STATES}'
+    else:
+        q = lambda names: "[" + ", ".join(f'"{s}"' for s, *_ in names) + "]"  # noqa: E731
+        mapping = (
+            f"inputs = {q(part.inputs)}, outputs = {q(part.outputs)}, states = {q(part.states)}"
+        )
+    return _with_vehicle1(
+        _model_toml(A, B, C, D, x0) + f'plant = {{ ssp = "{ssp}", {mapping}, model = "given" }}'
+    )
+
+
 def test_toml_and_ssp_plant_systems_give_bit_identical_runs(paper, tmp_path):
     """Two FMUs (actuator -> factor 0.5 -> body) as vehicle1: the TOML system form and the
     SSP form of the same system run bit for bit alike, and match the numpy reference."""
@@ -705,22 +735,10 @@ def test_toml_and_ssp_plant_systems_give_bit_identical_runs(paper, tmp_path):
     from bipform.agents.control.refsim import simulate
 
     f = paper.followers[0]
-    A, B, C, D, x0 = _system_model(f)
-    model = _model_toml(A, B, C, D, x0)
+    n = f.n + 2
     _system_ssp(tmp_path, f)
-    x0_body = ", ".join(f'"x0[{i + 1}]" = {float(v)!r}' for i, v in enumerate(f.x0))
-    toml_form = _with_vehicle1(
-        model + 'fmu = { components = [{ name = "act", path = "act.fmu" }, '
-        f'{{ name = "body", path = "body.fmu", parameters = {{ {x0_body} }} }}], '
-        'connections = [{ from = "act.y[1]", to = "body.u[1]", factor = 0.5 }, '
-        '{ from = "act.y[2]", to = "body.u[2]", factor = 0.5 }], '
-        'inputs = ["act.u[1]", "act.u[2]"], outputs = ["body.y[1]", "body.y[2]"], '
-        f'states = {_STATES}, model = "given" }}'
-    )
-    ssp_form = _with_vehicle1(
-        model + 'plant = { ssp = "vehicle.ssp", inputs = ["ux", "uy"], outputs = ["px", "py"], '
-        f'states = {_STATES}, model = "given" }}'
-    )
+    toml_form = _toml_system(f)
+    ssp_form = _ssp_system(f, "vehicle.ssp")
     sc_t = loads_scenario(toml_form, source="toml.toml", base=tmp_path)
     sc_s = loads_scenario(ssp_form, source="ssp.toml", base=tmp_path)
     sys_t, sys_s = sc_t.followers[0].fmu.system, sc_s.followers[0].fmu.system
@@ -749,11 +767,7 @@ def test_toml_and_ssp_plant_systems_give_bit_identical_runs(paper, tmp_path):
     from fmpy.ssp.ssd import read_ssd
 
     read_ssd(str(tmp_path / "exported.ssp"), validate=True)
-    q = lambda names: "[" + ", ".join(f'"{s}"' for s, *_ in names) + "]"  # noqa: E731
-    back = _with_vehicle1(
-        model + f'plant = {{ ssp = "exported.ssp", inputs = {q(v1.inputs)}, '
-        f'outputs = {q(v1.outputs)}, states = {q(v1.states)}, model = "given" }}'
-    )
+    back = _ssp_system(f, "exported.ssp", v1)
     sc_b = loads_scenario(back, source="back.toml", base=tmp_path)
     assert [c.name for c in sc_b.followers[0].fmu.system.components] == [
         "vehicle1_act",
@@ -768,7 +782,7 @@ def test_toml_and_ssp_plant_systems_give_bit_identical_runs(paper, tmp_path):
     y = stacked(b.records, "y")
     assert np.max(np.abs(y - tr.y.reshape(K, -1))) <= 1e-9 * max(1.0, np.max(np.abs(y)))
     x1 = np.array([r.x[0] for r in b.records])
-    assert np.max(np.abs(x1 - tr.x[:, : A.shape[0]])) <= 1e-9 * max(1.0, np.max(np.abs(x1)))
+    assert np.max(np.abs(x1 - tr.x[:, :n])) <= 1e-9 * max(1.0, np.max(np.abs(x1)))
 
 
 def test_algebraic_loop_in_an_ssp_is_refused_by_name(paper, tmp_path):
@@ -876,17 +890,8 @@ def test_libcosim_steps_an_exported_plant_system_like_bipform(paper, tmp_path):
 
     log_output_level(CosimLogLevel.ERROR)
     f = paper.followers[0]
-    A, B, C, D, x0 = _system_model(f)
     _system_fmus(tmp_path, f)
-    x0_body = ", ".join(f'"x0[{i + 1}]" = {float(v)!r}' for i, v in enumerate(f.x0))
-    text = _with_vehicle1(
-        _model_toml(A, B, C, D, x0) + 'fmu = { components = [{ name = "act", path = "act.fmu" }, '
-        f'{{ name = "body", path = "body.fmu", parameters = {{ {x0_body} }} }}], '
-        'connections = [{ from = "act.y[1]", to = "body.u[1]", factor = 0.5, offset = 0.25 }, '
-        '{ from = "act.y[2]", to = "body.u[2]", factor = 0.5 }], '
-        'inputs = ["act.u[1]", "act.u[2]"], outputs = ["body.y[1]", "body.y[2]"], '
-        f'states = {_STATES}, model = "given" }}'
-    )
+    text = _toml_system(f, offset=0.25)
     sc = loads_scenario(text, source="t.toml", base=tmp_path)
     path, parts = export_ssp(sc, tmp_path / "e.ssp")
     folder = tmp_path / "x"
@@ -928,13 +933,7 @@ def test_libcosim_steps_an_exported_plant_system_like_bipform(paper, tmp_path):
     Xc, Xb = np.array(got_c), np.array(got_b)
     assert np.max(np.abs(Xb[:, 2:])) > 0.1  # the inputs and the offset moved the body
     assert np.array_equal(Xc, Xb), f"max difference {np.max(np.abs(Xc - Xb))}"
-    q = lambda names: "[" + ", ".join(f'"{s}"' for s, *_ in names) + "]"  # noqa: E731
-    v1 = parts[1]
-    back = _with_vehicle1(
-        _model_toml(A, B, C, D, x0)
-        + f'plant = {{ ssp = "e.ssp", inputs = {q(v1.inputs)}, outputs = {q(v1.outputs)}, '
-        f'states = {q(v1.states)}, model = "given" }}'
-    )
+    back = _ssp_system(f, "e.ssp", parts[1])
     sysb = loads_scenario(back, source="b.toml", base=tmp_path).followers[0].fmu.system
     assert [(str(c.src), str(c.dst), c.factor, c.offset) for c in sysb.connections] == [
         ("vehicle1_act.y[1]", "vehicle1_body.u[1]", 0.5, 0.25),

@@ -53,24 +53,9 @@ __all__ = [
     "resolve_mapping",
     "plant_fmu_table",
     "component_parameters",
-    "PLANT_KEYS",
     "extract_fmu",
 ]
 
-#: the keys of a scenario's ``plant = {...}`` table
-PLANT_KEYS = {
-    "ssp",
-    "inputs",
-    "outputs",
-    "states",
-    "parameters",
-    "model",
-    "order",
-    "u_op",
-    "max_fit_error",
-    "identify_steps",
-    "y_op",
-}
 _SUPPORTED_IMPL = ("any", "CoSimulation")
 
 
@@ -174,6 +159,31 @@ def _check_connection(
             )
 
 
+def _component_end(
+    doc: SspDocument, conn: SspConnection, elem: str | None, cname: str
+) -> tuple[SspComponent, SspConnector]:
+    """The FMU component and connector at one end of a connection (checked)."""
+    system = doc.system
+    comp = system.component(elem or "")
+    if comp is None:
+        kind = (
+            "a nested ssd:System"
+            if elem in system.subsystems
+            else "an ssd:SignalDictionaryReference"
+            if elem in system.signal_dictionaries
+            else "no element of the system"
+        )
+        raise SspError(
+            f"{doc.path}: {conn.label()}: {elem!r} is {kind} (supported: connections to FMU "
+            "components of the top-level system)"
+        )
+    _check_component(doc, comp)
+    cc = comp.connector(cname)
+    if cc is None:
+        raise SspError(f"{doc.path}: {conn.label()}: component {elem!r} has no connector {cname!r}")
+    return comp, cc
+
+
 def _resolve(doc: SspDocument, name: str, role: str) -> Endpoint:
     """Follow one mapped connector (``role``: input / output) to a component connector."""
     system = doc.system
@@ -225,23 +235,7 @@ def _resolve(doc: SspDocument, name: str, role: str) -> Endpoint:
             f"{doc.path}: {conn.label()}: connects two system connectors (supported: system "
             "connector <-> FMU component connector)"
         )
-    comp = system.component(elem)
-    if comp is None:
-        kind = (
-            "a nested ssd:System"
-            if elem in system.subsystems
-            else "an ssd:SignalDictionaryReference"
-            if elem in system.signal_dictionaries
-            else "no element of the system"
-        )
-        raise SspError(
-            f"{doc.path}: {conn.label()}: {elem!r} is {kind} (supported: FMU components of the "
-            "top-level system)"
-        )
-    _check_component(doc, comp)
-    cc = comp.connector(cname)
-    if cc is None:
-        raise SspError(f"{doc.path}: {conn.label()}: component {elem!r} has no connector {cname!r}")
+    comp, cc = _component_end(doc, conn, elem, cname)
     if cc.kind not in (role, "inout"):
         raise SspError(
             f"{doc.path}: {conn.label()}: {elem}.{cname} has kind={cc.kind!r}, but {name!r} is "
@@ -253,22 +247,12 @@ def _resolve(doc: SspDocument, name: str, role: str) -> Endpoint:
 
 def _link(doc: SspDocument, conn: SspConnection) -> Link:
     """A connection between two components, oriented output -> input."""
-    system = doc.system
     ends = []
     for elem, cname in (
         (conn.start_element, conn.start_connector),
         (conn.end_element, conn.end_connector),
     ):
-        comp = system.component(elem or "")
-        if comp is None:
-            raise SspError(
-                f"{doc.path}: {conn.label()}: {elem!r} is not an FMU component of the top-level "
-                "system (supported: connections between FMU components)"
-            )
-        _check_component(doc, comp)
-        cc = comp.connector(cname)
-        if cc is None:
-            raise SspError(f"{doc.path}: {conn.label()}: {elem!r} has no connector {cname!r}")
+        comp, cc = _component_end(doc, conn, elem, cname)
         ends.append((comp.name, cc))
     (a, ca), (b, cb) = ends
     _check_connection(doc, conn, ca, cb, boundary=False)
