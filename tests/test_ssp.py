@@ -262,6 +262,35 @@ def test_round_trip_paper_example_bit_identical(paper, exported, tmp_path):
     assert rb.converged
 
 
+def _io(nx: int, indent: str = "          ") -> str:
+    """Component connectors u[1..2], y[1..2], x[1..nx] (Real)."""
+    rows = [("u", 2, "input"), ("y", 2, "output"), ("x", nx, "output")]
+    return "".join(
+        f'{indent}<ssd:Connector name="{v}[{j}]" kind="{k}"><ssc:Real /></ssd:Connector>\n'
+        for v, n, k in rows
+        for j in range(1, n + 1)
+    )
+
+
+_SYSTEM_CONNECTORS = (
+    "    <ssd:Connectors>\n"
+    + "".join(
+        f'      <ssd:Connector name="{c}" kind="{k}"><ssc:Real /></ssd:Connector>\n'
+        for c, k in (("ux", "input"), ("uy", "input"), ("px", "output"), ("py", "output"))
+    )
+    + "    </ssd:Connectors>\n"
+)
+
+
+def _fill(template: str) -> str:
+    return (
+        template.replace("{system_connectors}", _SYSTEM_CONNECTORS)
+        .replace("{io_x4}", _io(4))
+        .replace("{io_x2}", _io(2))
+        .replace("{io}", _io(0))
+    )
+
+
 _OMS_SSD = """<?xml version="1.0" encoding="UTF-8"?>
 <ssd:SystemStructureDescription xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon"
   xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription"
@@ -271,24 +300,10 @@ _OMS_SSD = """<?xml version="1.0" encoding="UTF-8"?>
   xmlns:oms="https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd"
   name="vehicle" version="1.0">
   <ssd:System name="root">
-    <ssd:Connectors>
-      <ssd:Connector name="ux" kind="input"><ssc:Real /></ssd:Connector>
-      <ssd:Connector name="uy" kind="input"><ssc:Real /></ssd:Connector>
-      <ssd:Connector name="px" kind="output"><ssc:Real /></ssd:Connector>
-      <ssd:Connector name="py" kind="output"><ssc:Real /></ssd:Connector>
-    </ssd:Connectors>
-    <ssd:Elements>
+{system_connectors}    <ssd:Elements>
       <ssd:Component name="body" type="application/x-fmu-sharedlibrary" source="resources/body.fmu">
         <ssd:Connectors>
-          <ssd:Connector name="u[1]" kind="input"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="u[2]" kind="input"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="y[1]" kind="output"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="y[2]" kind="output"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="x[1]" kind="output"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="x[2]" kind="output"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="x[3]" kind="output"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="x[4]" kind="output"><ssc:Real /></ssd:Connector>
-        </ssd:Connectors>
+{io_x4}        </ssd:Connectors>
         <ssd:ParameterBindings>
           <ssd:ParameterBinding source="resources/body.ssv" />
           <ssd:ParameterBinding>
@@ -324,6 +339,8 @@ _OMS_SSD = """<?xml version="1.0" encoding="UTF-8"?>
   </ssd:DefaultExperiment>
 </ssd:SystemStructureDescription>
 """
+
+_OMS_SSD = _fill(_OMS_SSD)
 
 _SSV = """<?xml version="1.0" encoding="UTF-8"?>
 <ssv:ParameterSet xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues"
@@ -627,30 +644,14 @@ _SYS_SSD = """<?xml version="1.0" encoding="UTF-8"?>
   xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues"
   name="vehicle" version="1.0">
   <ssd:System name="root">
-    <ssd:Connectors>
-      <ssd:Connector name="ux" kind="input"><ssc:Real /></ssd:Connector>
-      <ssd:Connector name="uy" kind="input"><ssc:Real /></ssd:Connector>
-      <ssd:Connector name="px" kind="output"><ssc:Real /></ssd:Connector>
-      <ssd:Connector name="py" kind="output"><ssc:Real /></ssd:Connector>
-    </ssd:Connectors>
-    <ssd:Elements>
+{system_connectors}    <ssd:Elements>
       <ssd:Component name="act" type="application/x-fmu-sharedlibrary" source="resources/act.fmu">
         <ssd:Connectors>
-          <ssd:Connector name="u[1]" kind="input"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="u[2]" kind="input"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="y[1]" kind="output"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="y[2]" kind="output"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="x[1]" kind="output"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="x[2]" kind="output"><ssc:Real /></ssd:Connector>
-        </ssd:Connectors>
+{io_x2}        </ssd:Connectors>
       </ssd:Component>
       <ssd:Component name="body" type="application/x-fmu-sharedlibrary" source="resources/body.fmu">
         <ssd:Connectors>
-          <ssd:Connector name="u[1]" kind="input"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="u[2]" kind="input"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="y[1]" kind="output"><ssc:Real /></ssd:Connector>
-          <ssd:Connector name="y[2]" kind="output"><ssc:Real /></ssd:Connector>
-          {body_x}
+{io}          {body_x}
         </ssd:Connectors>
         <ssd:ParameterBindings>
           <ssd:ParameterBinding source="resources/body.ssv" />
@@ -673,6 +674,9 @@ _SYS_SSD = """<?xml version="1.0" encoding="UTF-8"?>
   </ssd:System>
 </ssd:SystemStructureDescription>
 """
+
+
+_SYS_SSD = _fill(_SYS_SSD)
 
 
 def _system_ssp(tmp_path, f, *, extra="", edit=None):
