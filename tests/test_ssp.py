@@ -130,29 +130,41 @@ def test_export_is_schema_valid_and_fmpy_reads_it(paper, tmp_path, fmi):
         assert set(bound) == {"Ts"}  # SSP 1.0 parameters are scalars: arrays stay in the FMU
 
 
-def test_libcosim_steps_the_export_bit_identical_to_bipforms_plants(paper, exported, tmp_path):
+def _libcosim(ssd: Path, Ts: float):
+    """libcosim's execution of an SSD: (execution, last-value observer, override
+    manipulator, {slave: index}, {slave: {variable: reference}})."""
     cosim = pytest.importorskip("libcosimpy.CosimExecution")
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
     from libcosimpy.CosimManipulator import CosimManipulator
     from libcosimpy.CosimObserver import CosimObserver
 
     log_output_level(CosimLogLevel.ERROR)
-    path, comps = exported
-    folder = tmp_path / "unzipped"
-    with zipfile.ZipFile(path) as zf:
-        zf.extractall(folder)
-    Ts_ns = round(paper.run.Ts * 1e9)
-    ex = cosim.CosimExecution.from_ssp_file(ssp_path=str(folder / VARIANT_SSD), step_size=Ts_ns)
+    ex = cosim.CosimExecution.from_ssp_file(ssp_path=str(ssd), step_size=round(Ts * 1e9))
     observer = CosimObserver.create_last_value()
     ex.add_observer(observer)
     manip = CosimManipulator.create_override()
     ex.add_manipulator(manip)
     index = {s.name.decode(): s.index for s in ex.slave_infos()}
-    assert set(index) == {c.name for c in comps}
     refs = {
-        c.name: {v.name.decode(): v.reference for v in ex.slave_variables(index[c.name])}
-        for c in comps
+        name: {v.name.decode(): v.reference for v in ex.slave_variables(i)}
+        for name, i in index.items()
     }
+    return ex, observer, manip, index, refs
+
+
+def _unzip(path: Path, folder: Path) -> Path:
+    with zipfile.ZipFile(path) as zf:
+        zf.extractall(folder)
+    return folder
+
+
+def test_libcosim_steps_the_export_bit_identical_to_bipforms_plants(paper, exported, tmp_path):
+    path, comps = exported
+    Ts_ns = round(paper.run.Ts * 1e9)
+    ex, observer, manip, index, refs = _libcosim(
+        _unzip(path, tmp_path / "unzipped") / VARIANT_SSD, paper.run.Ts
+    )
+    assert set(index) == {c.name for c in comps}
 
     parts = build_plants(paper, tmp_path / "fmus")
     plants = [parts.leader, *parts.followers]
@@ -191,35 +203,24 @@ def test_libcosim_steps_the_export_bit_identical_to_bipforms_plants(paper, expor
 
 def test_libcosim_applies_the_exported_bindings(paper, exported, tmp_path):
     """Changing a bound start value in the SSD changes what libcosim simulates."""
-    cosim = pytest.importorskip("libcosimpy.CosimExecution")
-    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
-    from libcosimpy.CosimObserver import CosimObserver
     from lxml import etree
 
-    log_output_level(CosimLogLevel.ERROR)
     path, _ = exported
-    folder = tmp_path / "unzipped"
-    with zipfile.ZipFile(path) as zf:
-        zf.extractall(folder)
+    folder = _unzip(path, tmp_path / "unzipped")
     tree = etree.parse(str(folder / VARIANT_SSD))
     (value,) = tree.xpath(
         "//ssd:Component[@name='vehicle2']//ssv:Parameter[@name='x0[1]']/ssv:Real", namespaces=NS
     )
     value.set("value", "123.5")
     tree.write(str(folder / "Edited.ssd"), xml_declaration=True, encoding="UTF-8")
-    ex = cosim.CosimExecution.from_ssp_file(
-        ssp_path=str(folder / "Edited.ssd"), step_size=round(paper.run.Ts * 1e9)
-    )
-    ob = CosimObserver.create_last_value()
-    ex.add_observer(ob)
-    idx = {s.name.decode(): s.index for s in ex.slave_infos()}["vehicle2"]
-    refs = {v.name.decode(): v.reference for v in ex.slave_variables(idx)}
+    ex, ob, _, index, refs = _libcosim(folder / "Edited.ssd", paper.run.Ts)
+    idx = index["vehicle2"]
     assert ex.step(1)
     f = paper.followers[1]
     x0 = f.x0.copy()
     x0[0] = 123.5
     x1 = f.A @ x0  # u = 0
-    assert ob.last_real_values(idx, [refs["x[1]"]]) == [x1[0]]
+    assert ob.last_real_values(idx, [refs["vehicle2"]["x[1]"]]) == [x1[0]]
 
 
 def test_export_cli(tmp_path, capsys):
@@ -886,33 +887,14 @@ def test_libcosim_steps_an_exported_plant_system_like_bipform(paper, tmp_path):
     """actuator -> (0.5 u + 0.25) -> body exported: libcosim applies the LinearTransformation
     and steps the two FMUs bit for bit like bipform's SystemPlant; importing the export back
     gives the same connections (factor and offset)."""
-    cosim = pytest.importorskip("libcosimpy.CosimExecution")
     from bipform.orchestrator.plants.thirdparty import follower_plant
-    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
-    from libcosimpy.CosimManipulator import CosimManipulator
-    from libcosimpy.CosimObserver import CosimObserver
 
-    log_output_level(CosimLogLevel.ERROR)
     f = paper.followers[0]
     _system_fmus(tmp_path, f)
     text = _toml_system(f, offset=0.25)
     sc = loads_scenario(text, source="t.toml", base=tmp_path)
     path, parts = export_ssp(sc, tmp_path / "e.ssp")
-    folder = tmp_path / "x"
-    with zipfile.ZipFile(path) as zf:
-        zf.extractall(folder)
-    ex = cosim.CosimExecution.from_ssp_file(
-        ssp_path=str(folder / VARIANT_SSD), step_size=round(paper.run.Ts * 1e9)
-    )
-    ob = CosimObserver.create_last_value()
-    ex.add_observer(ob)
-    manip = CosimManipulator.create_override()
-    ex.add_manipulator(manip)
-    idx = {s.name.decode(): s.index for s in ex.slave_infos()}
-    refs = {
-        c: {v.name.decode(): v.reference for v in ex.slave_variables(idx[c])}
-        for c in ("vehicle1_act", "vehicle1_body")
-    }
+    ex, ob, manip, idx, refs = _libcosim(_unzip(path, tmp_path / "x") / VARIANT_SSD, paper.run.Ts)
     plant = follower_plant(sc.followers[0], paper.run.Ts)
     plant.setup()
     rng = np.random.default_rng(1)
