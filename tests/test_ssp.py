@@ -968,3 +968,20 @@ def test_system_level_binding_with_prefix_overrides_the_component(paper, tmp_pat
     _handmade_ssp(tmp_path, f, ssd=bad)
     with pytest.raises(SpecError, match=r"parameter 'wheel.x0\[1\]' names no component"):
         loads_scenario(_spec_with(tmp_path), source="s.toml", base=tmp_path)
+
+
+def test_check_cli(paper, exported, tmp_path, capsys):
+    from bipform.orchestrator.cli import main
+
+    path, _ = exported
+    assert main(["ssp", "check", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "SSP 1.0" in out and "7 components, 54 system connectors, 54 connections" in out
+    assert "vehicle1       resources/vehicle1.fmu  (CoSimulation; 2 input, 6 output" in out
+    bad = tmp_path / "bad.ssp"
+    bad.write_text("no zip")
+    assert main(["ssp", "check", str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "bad.ssp: not an SSP archive" in err
+    assert main(["ssp", "check"]) == 2
+    assert main(["ssp"]) == 2
