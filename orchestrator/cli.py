@@ -371,7 +371,7 @@ def load_resolved(spec: str, *, quiet: bool = False):
             for f in sc.followers:
                 if f.fit:
                     print(
-                        f"{f.name}: {Path(f.fmu.path).name} model {f.fmu.model}, order {f.n}, "
+                        f"{f.name}: {f.fmu.label} model {f.fmu.model}, order {f.n}, "
                         f"fit error {f.fit.get('fit_error', float('nan')):.3g}",
                         file=sys.stderr,
                     )
@@ -599,9 +599,13 @@ def _summary(res, out: str) -> str:
     if res.steps_per_second:
         lines.append(f"rate: {res.steps_per_second:,.0f} steps/s")
     if res.max_error_final is not None:
+        from .observers import FORMATION_TOL, THIRDPARTY_TOL
+
         lines.append(
             f"final max_i |e_i|: {res.max_error_final:.3e}   formation "
             + ("converged" if res.converged else "NOT converged")
+            + f" (max|e_i| < {FORMATION_TOL:g}; third-party plants < {THIRDPARTY_TOL:g}, as "
+            "bipform verify)"
         )
     rej = res.stats.get("rejected") if isinstance(res.stats, dict) else None
     if rej:

@@ -565,7 +565,9 @@ def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
         names[key] = tuple(raw)
     if not names["inputs"]:
         raise cx.fail(f"{path}.inputs", "expected at least one input variable (u)")
-    if len(names["outputs"]) != p:
+    # an FMI 3 array name carries several values: the exact count (p) is checked against
+    # the FMU before anything runs (thirdparty.check_follower_plant)
+    if len(names["outputs"]) > p:
         raise cx.fail(
             f"{path}.outputs",
             f"expected {p} output variables (p = {p}), got {len(names['outputs'])}",
@@ -582,7 +584,7 @@ def _fmu_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
         order = int(cx.number(order, f"{path}.order", positive=True, integer=True))
     u_op = obj.get("u_op")
     if u_op is not None:
-        u_op = tuple(float(v) for v in cx.vector(u_op, f"{path}.u_op", len(names["inputs"])))
+        u_op = tuple(float(v) for v in cx.vector(u_op, f"{path}.u_op", None))
     y_op = obj.get("y_op")
     if y_op is not None:
         y_op = tuple(float(v) for v in cx.vector(y_op, f"{path}.y_op", p))
@@ -630,6 +632,15 @@ def _plant_ref(cx: _Ctx, obj: Any, path: str, p: int) -> FmuRef:
     except SspError as exc:
         raise cx.fail(f"{path}.ssp", str(exc)) from None
     return _fmu_ref(cx, table, path, p)
+
+
+def _toml_key(key: str) -> str:
+    """A TOML key: bare when it can be (letters, digits, '_', '-'), else quoted."""
+    return (
+        key
+        if key and key.replace("_", "").replace("-", "").isalnum() and key.isascii()
+        else (_toml_value(key))
+    )
 
 
 def _follower_name(cx: _Ctx, ft: Any, path: str, idx: int, names: set[str]) -> str:
@@ -933,7 +944,9 @@ def scenario_to_toml(sc: Scenario) -> str:
                 parts.append(f"states = {_toml_value(list(r.states))}")
             if r.parameters:
                 parts.append(
-                    "parameters = { " + ", ".join(f"{k} = {v!r}" for k, v in r.parameters) + " }"
+                    "parameters = { "
+                    + ", ".join(f"{_toml_key(k)} = {v!r}" for k, v in r.parameters)
+                    + " }"
                 )
             for key in ("u_op", "y_op"):
                 if getattr(r, key) is not None:
@@ -946,7 +959,7 @@ def scenario_to_toml(sc: Scenario) -> str:
                     if c.parameters:
                         cp.append(
                             "parameters = { "
-                            + ", ".join(f"{_toml_value(k)} = {v!r}" for k, v in c.parameters)
+                            + ", ".join(f"{_toml_key(k)} = {v!r}" for k, v in c.parameters)
                             + " }"
                         )
                     comps.append("{ " + ", ".join(cp) + " }")
