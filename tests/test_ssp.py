@@ -488,7 +488,16 @@ def _ssd_variant(old, new):
         (
             'source="resources/body.fmu"',
             'source="resources/body.fmu" implementation="ModelExchange"',
-            ["implementation='ModelExchange'", "supported: CoSimulation"],
+            ["implementation='ModelExchange' on an FMU that also has Co-Simulation"],
+        ),
+        (
+            'source="resources/body.fmu"',
+            'source="resources/body.fmu" implementation="ScheduledExecution"',
+            [
+                "SystemStructureDescription.xsd",
+                "attribute 'implementation'",
+                "'ScheduledExecution'",
+            ],
         ),
         (
             '<ssd:ParameterBinding source="resources/body.ssv" />',
@@ -864,14 +873,79 @@ def test_plant_tables_follow_the_json_schema(exported):
     assert list(v.iter_errors(tomllib.loads(no_model)))
 
 
-def test_fmi3_export_is_refused_on_import_by_name(paper, tmp_path):
-    """FMI 3 plants export u[1] element connectors; importing them back is refused clearly."""
+def test_fmi3_round_trip_bit_identical(paper, tmp_path):
+    """FMI 3 plants: export (u[1] element connectors of the array u), import, same run."""
     _, comps = export_ssp(paper, tmp_path / "plants3.ssp", fmi_version=3)
-    with pytest.raises(SpecError) as exc:
-        loads_scenario(_import_text(comps, "plants3.ssp"), source="s.toml", base=tmp_path)
-    msg = str(exc.value)
-    assert "plants3.ssp: SystemStructure.ssd" in msg and "Component 'vehicle1'" in msg
-    assert "element of the FMI 3.0 array" in msg and "supported: scalar variables" in msg
+    sc = loads_scenario(_import_text(comps, "plants3.ssp"), source="s.toml", base=tmp_path)
+    assert sc.followers[0].fmu.inputs == ("u[1]", "u[2]")
+    a, b = Recorder(), Recorder()
+    K = 40
+    ra = run(paper, observers=[a], steps=K, fmu_dir=tmp_path / "a", fmi_version=3)
+    rb = run(sc, observers=[b], steps=K, fmu_dir=tmp_path / "b", fmi_version=3)
+    assert ra.status == rb.status == "ok", (ra.error, rb.error)
+    for key in ("x", "y", "u", "eta", "e"):
+        assert np.array_equal(stacked(a.records, key), stacked(b.records, key)), key
+
+
+def test_model_exchange_component_runs_with_cvode(tmp_path):
+    """implementation="ModelExchange" on an ME-only FMU: integrated like the fmu = {...} form."""
+    pytest.importorskip("pythonfmu3")
+    from bipform.orchestrator.plants.me import MePlant
+    from bipform.orchestrator.plants.thirdparty import follower_plant
+    from pythonfmu3 import FmuBuilder
+
+    me = Path(FmuBuilder.build_FMU(ROOT / "tests" / "thirdparty" / "osc_me.py", dest=tmp_path))
+    ssd = f"""<?xml version="1.0" encoding="UTF-8"?>
+<ssd:SystemStructureDescription xmlns:ssc="{NS["ssc"]}" xmlns:ssd="{NS["ssd"]}" name="osc" version="1.0">
+  <ssd:System name="root">
+    <ssd:Elements>
+      <ssd:Component name="osc" source="resources/osc.fmu" implementation="ModelExchange">
+        <ssd:Connectors>
+          <ssd:Connector name="F1" kind="input"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="F2" kind="input"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="p1" kind="output"><ssc:Real /></ssd:Connector>
+          <ssd:Connector name="p2" kind="output"><ssc:Real /></ssd:Connector>
+        </ssd:Connectors>
+      </ssd:Component>
+    </ssd:Elements>
+  </ssd:System>
+</ssd:SystemStructureDescription>
+"""
+    with zipfile.ZipFile(tmp_path / "osc.ssp", "w") as zf:
+        zf.writestr("SystemStructure.ssd", ssd)
+        zf.write(me, "resources/osc.fmu")
+    text = (SPECS / "paper_example.toml").read_text()
+    head, _, tail = text.partition("[[followers]]")
+    follower = (
+        'name = "osc"\ndelta = [0.0, 0.0]\n'
+        'plant = { ssp = "osc.ssp", inputs = ["osc.F1", "osc.F2"], '
+        'outputs = ["osc.p1", "osc.p2"], model = "identify" }\n\n'
+    )
+    sc = loads_scenario(
+        head + "[[followers]]\n" + follower + "[[followers]]" + tail.split("[[followers]]", 1)[1],
+        source="s.toml",
+        base=tmp_path,
+    )
+    f = sc.followers[0]
+    ssp_plant = follower_plant(f, 0.1, states=False)
+    own = MePlant(me, "osc", inputs=["F1", "F2"], outputs=["p1", "p2"], Ts=0.1)
+    assert isinstance(ssp_plant, MePlant)
+    rng = np.random.default_rng(2)
+    ys = {"ssp": [], "own": []}
+    for p in (ssp_plant, own):
+        p.setup()
+    try:
+        for k in range(15):
+            u = rng.normal(size=2)
+            for key, p in (("ssp", ssp_plant), ("own", own)):
+                p.set_inputs(u)
+                ys[key].append(p.get_outputs())
+                p.do_step(k)
+    finally:
+        for p in (ssp_plant, own):
+            p.terminate()
+    assert np.max(np.abs(ys["own"])) > 0.01
+    assert np.array_equal(ys["ssp"], ys["own"])
 
 
 def test_connector_that_is_no_fmu_variable_is_named(paper, tmp_path):

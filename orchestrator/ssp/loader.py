@@ -21,7 +21,8 @@ Each component's FMU is extracted from the archive into the FMU cache (content-a
 ``parameters`` are applied after them. Components the mapped connectors do not reach are not
 used (so one follower can be taken out of a whole exported system).
 
-Supported: FMU components (Co-Simulation, FMI 2 or 3) of the top-level system, Real
+Supported: FMU components (FMI 2 or 3; Co-Simulation, or Model Exchange for an FMU that has
+only Model Exchange, integrated by fmpy's CVode) of the top-level system, Real
 connectors, LinearTransformation on connections between two components (identity on the
 connections of the mapped system connectors), equal units (or
 ``suppressUnitConversion="true"``), Real parameter values, connections without algebraic
@@ -56,7 +57,7 @@ __all__ = [
     "extract_fmu",
 ]
 
-_SUPPORTED_IMPL = ("any", "CoSimulation")
+_SUPPORTED_IMPL = ("any", "CoSimulation", "ModelExchange")
 
 
 @dataclass(frozen=True)
@@ -105,7 +106,7 @@ def _check_component(doc: SspDocument, comp: SspComponent) -> None:
     if comp.implementation not in _SUPPORTED_IMPL:
         raise SspError(
             f"{doc.where(el, comp.line)}: implementation={comp.implementation!r} (supported: "
-            "CoSimulation or any, run as Co-Simulation)"
+            "any, CoSimulation, ModelExchange)"
         )
     src = comp.source[2:] if comp.source.startswith("./") else comp.source
     if src not in doc.members:
@@ -424,18 +425,28 @@ def _check_variables(doc: SspDocument, mp: PlantMapping, paths: dict[str, str]) 
                 f"{doc.where(f'Component {comp.name!r}', comp.line)}: {comp.source} is not a "
                 f"readable FMU: {exc}"
             ) from None
+        where = doc.where(f"Component {comp.name!r}", comp.line)
+        cs, me = md.coSimulation is not None, md.modelExchange is not None
+        if comp.implementation == "CoSimulation" and not cs:
+            raise SspError(
+                f"{where}: implementation='CoSimulation' but {comp.source} has no Co-Simulation "
+                "interface (supported: implementation='ModelExchange' or 'any' for it)"
+            )
+        if comp.implementation == "ModelExchange" and (cs or not me):
+            raise SspError(
+                f"{where}: implementation='ModelExchange' on an FMU "
+                + ("that also has Co-Simulation" if cs else "without Model Exchange")
+                + " (supported: Model Exchange for FMUs that have only Model Exchange, "
+                "integrated with fmpy's CVode; otherwise implementation='CoSimulation')"
+            )
         by_name = {v.name: v for v in md.modelVariables}
         for name in sorted(used.get(comp.name, ())):
             if name in by_name:
                 continue
             base = name.split("[", 1)[0]
             v = by_name.get(base)
-            if v is not None and getattr(v, "dimensions", None):
-                raise SspError(
-                    f"{doc.where(f'Component {comp.name!r} Connector {name!r}', comp.line)}: an "
-                    f"element of the FMI {md.fmiVersion} array {base!r} (supported: scalar "
-                    "variables; FMI 3 array elements are not mapped from SSP yet)"
-                )
+            if v is not None and getattr(v, "dimensions", None) and name.endswith("]"):
+                continue  # an element of an FMI 3 array (SSP 1.0 connectors are scalars)
             raise SspError(
                 f"{doc.where(f'Component {comp.name!r} Connector {name!r}', comp.line)}: "
                 f"{comp.source} has no variable {name!r}"
