@@ -80,7 +80,7 @@ def measure(row: str, scen: str, steps: int) -> dict:
         observers = []
         transport = None
         if row.startswith("full"):
-            from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+            from bipform.orchestrator.transports.zenoh import ZenohTransport
 
             transport = ZenohTransport(agents_per_process=_agents_per_process(N))
             if row == "full":

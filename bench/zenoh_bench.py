@@ -52,7 +52,7 @@ SPEC = ROOT / "specs" / "paper_example.toml"
 
 
 def _zenoh_config(listen, connect):
-    from bipform.agents.peer.runtime import make_zenoh_config
+    from bipform.agents.peer.session import make_zenoh_config
 
     return make_zenoh_config(mode="peer", listen=listen, connect=connect, multicast_scouting=False)
 
@@ -244,7 +244,7 @@ def bare_row(steps: int, warmup: int, per_process: int, signed: bool = False) ->
     import zenoh
     from bipform.agents.peer.keys import RunKeys
     from bipform.agents.peer.wire import Kind, Signer, Verifier
-    from bipform.orchestrator.transports.zenoh_transport import free_port
+    from bipform.orchestrator.transports.zenoh import free_port
 
     sc, configs = _paper()
     run = f"bare-{os.getpid()}-{time.monotonic_ns() % 10**6}"
@@ -373,7 +373,7 @@ def bare_row(steps: int, warmup: int, per_process: int, signed: bool = False) ->
 def transport_row(steps: int, warmup: int, per_process: int) -> float:
     """One repetition of the ZenohTransport exchange loop; returns steps/s."""
     from bipform.orchestrator.transport import RunSetup
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
 
     sc, configs = _paper()
     r = np.array(sc.leader.r0, dtype=float)

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..agents.peer.cli_common import add_zenoh_config_args
+from ..agents.peer.cli_common import add_session_args
 
 __all__ = ["main"]
 
@@ -148,30 +148,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="K",
         help="controller peers hosted per agent process (default 1)",
     )
-    r.add_argument(
-        "-e",
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="Zenoh endpoint to connect to (repeatable), e.g. a router's",
+    add_session_args(
+        r,
+        connect_help="Zenoh endpoint to connect to (repeatable), e.g. a router's",
+        listen_help="Zenoh endpoint to listen on (default tcp/127.0.0.1:<free port>)",
+        mode_help="Zenoh session mode (default peer; client: through a router)",
     )
-    r.add_argument(
-        "-l",
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="Zenoh endpoint to listen on (default tcp/127.0.0.1:<free port>)",
-    )
-    r.add_argument(
-        "-m",
-        "--mode",
-        choices=["peer", "client"],
-        default=None,
-        help="Zenoh session mode (default peer; client: through a router)",
-    )
-    add_zenoh_config_args(r)
     r.add_argument(
         "--agent-connect",
         action="append",
@@ -467,7 +449,7 @@ def make_transport(args: argparse.Namespace):
         if opt("inject") is not None or opt("agent_inject") is not None:
             raise UsageError("--inject / --agent-inject need --transport zenoh (messages to delay)")
         return LocalTransport()
-    from .transports.zenoh_transport import ZenohTransport
+    from .transports.zenoh import ZenohTransport
 
     inject, agent_inject = _inject_options(args)
     link_policy = None
@@ -510,8 +492,8 @@ def _inject_options(
     given = opt("agent_inject")
     if text is None and not given:
         return None, None
+    from ..agents.peer.faults import InjectSpec
     from ..agents.peer.main import parse_agent_ids
-    from ..agents.peer.runtime import InjectSpec
 
     try:
         spec = InjectSpec.parse(text, source=source)

@@ -13,7 +13,7 @@ observer, Ctrl-C), so the controllers are aborted with the reason.
 
 :class:`LocalTransport` runs every :class:`~bipform.agents.control.laws.AgentController` in this
 process: fast, for unit tests and ``--transport local``. The Zenoh transport (separate peers)
-is :mod:`bipform.orchestrator.transports.zenoh_transport`.
+is :mod:`bipform.orchestrator.transports.zenoh`.
 """
 
 from __future__ import annotations

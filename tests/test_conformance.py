@@ -65,7 +65,7 @@ def reap(procs, timeout: float = 15.0) -> list[int | None]:
 
 
 def free_endpoint() -> str:
-    from bipform.orchestrator.transports.zenoh_transport import free_port
+    from bipform.orchestrator.transports.zenoh import free_port
 
     return f"tcp/127.0.0.1:{free_port()}"
 
@@ -96,7 +96,7 @@ def run_with_minimal_agent(spec: Path, replace: int, out: Path, tmp: Path, fmu_d
     the minimal agent; every agent started from the command line the orchestrator prints."""
     from bipform.orchestrator.master import run
     from bipform.orchestrator.spec import load_scenario
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
 
     procs: dict[int, subprocess.Popen] = {}
     lines: list[str] = []
@@ -187,7 +187,7 @@ def test_minimal_agent_speaking_version_2_is_refused_naming_both_versions(tmp_pa
     from bipform.agents.control.laws import agent_configs
     from bipform.orchestrator.spec import load_scenario
     from bipform.orchestrator.transport import RunSetup
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
 
     sc = load_scenario(SPECS / "paper_example.toml")
     run_id = "conformance-version"

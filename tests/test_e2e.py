@@ -9,7 +9,7 @@ from bipform.orchestrator.log.mcaplog import McapLogger, read_log
 from bipform.orchestrator.log.verify import verify_log
 from bipform.orchestrator.master import run
 from bipform.orchestrator.transport import LocalTransport
-from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+from bipform.orchestrator.transports.zenoh import ZenohTransport
 
 pytestmark = [pytest.mark.fmu, pytest.mark.zenoh]
 

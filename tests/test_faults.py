@@ -736,7 +736,7 @@ def link_policy_spec(tmp: Path, name: str, policy: str | None) -> Path:
 
 
 def test_inject_spec_text_and_errors():
-    from bipform.agents.peer.runtime import InjectSpec
+    from bipform.agents.peer.faults import InjectSpec
 
     spec = InjectSpec.parse(INJECT)
     assert spec is not None and spec.delay == 0.002 and spec.jitter == 0.003

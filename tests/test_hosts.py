@@ -191,7 +191,7 @@ ROGUE = textwrap.dedent(
     from pathlib import Path
     import numpy as np
     import zenoh
-    from bipform.agents.peer.runtime import make_zenoh_config
+    from bipform.agents.peer.session import make_zenoh_config
     from bipform.agents.peer.wire import Kind, Signer, secret_from_hex
 
     mode, endpoint, config, run, key_file, stop, report = sys.argv[1:8]
@@ -387,7 +387,7 @@ def test_remote_plants_with_feedthrough_and_the_leader_equal_local(tmp_path):
     from bipform.orchestrator.master import run
     from bipform.orchestrator.spec import load_scenario, scenario_to_toml
     from bipform.orchestrator.transport import LocalTransport
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
 
     gen = generate_scenario(4, 3, feedthrough=2, steps=60)
     spec = tmp_path / "gen.toml"
@@ -436,7 +436,7 @@ def _one_remote(tmp_path, name="vehicle3", **kw):
     from bipform.orchestrator.master import build_plants
     from bipform.orchestrator.spec import load_scenario
     from bipform.orchestrator.transport import RunSetup
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
 
     sc = load_scenario(SPECS / "paper_example.toml")
     procs: list = []
@@ -501,9 +501,9 @@ def test_plant_host_with_another_fmu_is_refused_naming_both_hashes(tmp_path):
 # -- loopback: router, user-password, ACL, config layering ------------------------------------
 @pytest.mark.zenoh
 def test_user_password_and_acl_on_a_router_block_a_forged_put(tmp_path, monkeypatch):
-    from bipform.agents.peer.runtime import make_zenoh_config
+    from bipform.agents.peer.session import make_zenoh_config
     from bipform.orchestrator.transports.router import Router
-    from bipform.orchestrator.transports.zenoh_transport import free_port
+    from bipform.orchestrator.transports.zenoh import free_port
 
     monkeypatch.chdir(tmp_path)  # the configs' relative credentials.txt
     (tmp_path / "credentials.txt").write_text("orchestrator:o-pw\nagent-1:a1-pw\n")
@@ -564,7 +564,7 @@ def test_shipped_acl_file_is_acl_agents_for_six_agents():
 
 
 def test_config_files_are_layered_in_order(tmp_path):
-    from bipform.agents.peer.runtime import make_zenoh_config
+    from bipform.agents.peer.session import make_zenoh_config
 
     conf = make_zenoh_config(
         config_file=[ZCONF / "router_mtls.json5", ZCONF / "acl_agents.json5"],

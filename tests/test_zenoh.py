@@ -30,7 +30,7 @@ from bipform.errors import PeerError, ProtocolError, TransportTimeout
 
 zenoh = pytest.importorskip("zenoh")
 
-from bipform.orchestrator.transports.zenoh_transport import ZenohTransport, free_port  # noqa: E402
+from bipform.orchestrator.transports.zenoh import ZenohTransport, free_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SPECS = ROOT / "specs"
@@ -121,7 +121,7 @@ def agent_env(secret: bytes | None = None) -> dict[str, str]:
 
 
 def peer_config(connect):
-    from bipform.agents.peer.runtime import make_zenoh_config
+    from bipform.agents.peer.session import make_zenoh_config
 
     return make_zenoh_config(connect=connect, listen=["tcp/127.0.0.1:0"])
 
@@ -177,7 +177,7 @@ def test_generated_48_agents_packed_two_processes():
 @pytest.mark.zenoh
 def test_through_a_router_with_client_agents():
     """Distributed layout: a Zenoh router, the orchestrator and the agents as its clients."""
-    from bipform.agents.peer.runtime import make_zenoh_config
+    from bipform.agents.peer.session import make_zenoh_config
 
     scenario, dsg = load("paper_example_output.toml")
     ref = reference(scenario, dsg, 50)
@@ -553,7 +553,7 @@ _ORCHESTRATOR = textwrap.dedent(
     from bipform.agents.control.design import design
     from bipform.agents.control.laws import agent_configs
     from bipform.orchestrator.transport import RunSetup
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
     s = load_scenario(sys.argv[1]); d = design(s)
     r = np.array(s.leader.r0); x = [np.array(f.x0) for f in s.followers]
     tr = ZenohTransport(agents_per_process=3)
@@ -799,7 +799,7 @@ def test_parse_agent_ids():
 
 
 def test_default_listen_follows_connect():
-    from bipform.agents.peer.runtime import default_listen, make_zenoh_config
+    from bipform.agents.peer.session import default_listen, make_zenoh_config
 
     assert default_listen(["tcp/127.0.0.1:7447"]) == ["tcp/127.0.0.1:0"]
     assert default_listen(["tcp/10.0.0.5:7447"]) == ["tcp/0.0.0.0:0"]

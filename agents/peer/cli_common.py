@@ -1,6 +1,6 @@
 """What the bipform peers' command lines share (``bipform agent``, ``bipform plant-host``,
 ``bipform router``; ``bipform run`` takes the Zenoh config flags): the Zenoh config flags and
-the serve loop of the long-lived peers."""
+the serve loop of the long-lived peers. The connection flags are defined here only."""
 
 from __future__ import annotations
 
@@ -8,11 +8,18 @@ import argparse
 import signal
 import sys
 import traceback
-from typing import Protocol
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 from ...errors import BipformError
 
-__all__ = ["add_session_args", "add_zenoh_config_args", "serve"]
+__all__ = [
+    "add_session_args",
+    "add_zenoh_config_args",
+    "require_endpoint",
+    "serve",
+    "zenoh_config_from_args",
+]
 
 
 class _Server(Protocol):
@@ -24,28 +31,58 @@ class _Server(Protocol):
     def request_stop(self, signum: int) -> None: ...
 
 
-def add_session_args(p: argparse.ArgumentParser, *, connect_example: str, listen_help: str) -> None:
-    """A peer's session options: ``-m/--mode``, ``-e/--connect``, ``-l/--listen`` and
-    :func:`add_zenoh_config_args` (the flags follow zenoh-python's examples)."""
-    p.add_argument(
-        "--mode",
-        "-m",
-        choices=("peer", "client"),
-        default=None,
-        help="zenoh session mode (default: peer)",
-    )
+def add_session_args(
+    p: argparse.ArgumentParser,
+    *,
+    connect_example: str = "tcp/127.0.0.1:7447",
+    listen_help: str,
+    connect_help: str | None = None,
+    modes: Sequence[str] = ("peer", "client"),
+    mode_help: str = "zenoh session mode (default: peer)",
+) -> None:
+    """The connection flags of every bipform process, defined here only: ``-m/--mode``
+    (one of ``modes``; none when empty), ``-e/--connect``, ``-l/--listen`` and
+    :func:`add_zenoh_config_args` (the flags follow zenoh-python's examples).
+    :func:`zenoh_config_from_args` turns them into a Zenoh config."""
+    if modes:
+        p.add_argument("--mode", "-m", choices=tuple(modes), default=None, help=mode_help)
     p.add_argument(
         "--connect",
         "-e",
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help=f"endpoint to connect to, e.g. {connect_example} (repeatable)",
+        help=connect_help or f"endpoint to connect to, e.g. {connect_example} (repeatable)",
     )
     p.add_argument(
         "--listen", "-l", action="append", default=None, metavar="ENDPOINT", help=listen_help
     )
     add_zenoh_config_args(p)
+
+
+def require_endpoint(args: argparse.Namespace) -> None:
+    """ValueError (usage) unless the flags say how to find the others."""
+    if not args.connect and args.config is None and not args.multicast:
+        raise ValueError("--connect ENDPOINT is required (or -c CONFIG, or --multicast-scouting)")
+
+
+def zenoh_config_from_args(args: argparse.Namespace) -> Any:
+    """The Zenoh config of a peer (agent process, plant host) from its connection flags: a
+    peer given no ``-l`` and no ``-c`` listens where
+    :func:`~bipform.agents.peer.session.default_listen` says. Imports Zenoh (call it after
+    the usage checks)."""
+    from .session import default_listen, make_zenoh_config
+
+    listen = args.listen
+    if listen is None and args.config is None and (args.mode or "peer") == "peer":
+        listen = default_listen(args.connect)
+    return make_zenoh_config(
+        mode=args.mode,
+        connect=args.connect,
+        listen=listen,
+        config_file=args.config,
+        multicast_scouting=args.multicast,
+    )
 
 
 def add_zenoh_config_args(p: argparse.ArgumentParser) -> None:

@@ -37,7 +37,15 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-__all__ = ["PREFIX", "RUN_ID_PATTERN", "RunKeys", "validate_run_id"]
+__all__ = [
+    "ANY_RUN",
+    "EVERY_RUN",
+    "PREFIX",
+    "RUN_ID_PATTERN",
+    "KeyTree",
+    "RunKeys",
+    "validate_run_id",
+]
 
 PREFIX = "bipform"
 RUN_ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
@@ -60,13 +68,11 @@ def _agent_id(i: int) -> int:
 
 
 @dataclass(frozen=True)
-class RunKeys:
-    """The key expressions of one run (``RunKeys("r1").eta(3)`` -> ``bipform/r1/agent/3/eta``)."""
+class KeyTree:
+    """The key expressions under ``bipform/<run_id>``, unchecked: :class:`RunKeys` for one
+    run, :data:`ANY_RUN` (run chunk ``*``) for the patterns of a router's access control."""
 
     run_id: str
-
-    def __post_init__(self) -> None:
-        validate_run_id(self.run_id)
 
     @property
     def root(self) -> str:
@@ -141,6 +147,14 @@ class RunKeys:
         return f"{self.root}/alive/fmu/*"
 
     # -- parsing -----------------------------------------------------------------------------
+    @property
+    def all_fmu_calls(self) -> str:
+        return f"{self.root}/fmu/*/call"
+
+    @property
+    def all_fmu_replies(self) -> str:
+        return f"{self.root}/fmu/*/reply"
+
     def agent_of(self, key: str) -> int | None:
         """The agent id in ``.../agent/<i>/...``, ``.../plant/<i>/...`` or
         ``.../alive/agent/<i>``; None for any other key."""
@@ -172,3 +186,17 @@ class RunKeys:
         else:
             return None
         return int(tok) if tok.isdigit() else None
+
+
+@dataclass(frozen=True)
+class RunKeys(KeyTree):
+    """The key expressions of one run (``RunKeys("r1").eta(3)`` -> ``bipform/r1/agent/3/eta``)."""
+
+    def __post_init__(self) -> None:
+        validate_run_id(self.run_id)
+
+
+#: the keys of every run (``bipform/*/...``): the patterns of a router's access control
+ANY_RUN = KeyTree("*")
+#: everything every run owns
+EVERY_RUN = f"{PREFIX}/**"

@@ -14,7 +14,7 @@ port on loopback when every ``--connect`` endpoint is loopback (all interfaces o
 
 ``--inject SPEC`` (default ``$BIPFORM_INJECT``) is fault injection for tests and robustness
 demonstrations: this process's outgoing messages are delayed, reordered and duplicated
-(:class:`~bipform.agents.peer.runtime.InjectSpec`); off by default.
+(:class:`~bipform.agents.peer.faults.InjectSpec`); off by default.
 
 Exit status: 0 the run ended normally, 1 runtime error (``error: ...`` on stderr), 2 usage,
 128 + signal when stopped by SIGINT / SIGTERM.
@@ -29,14 +29,14 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ...errors import BipformError
-from .cli_common import add_session_args, serve
+from .cli_common import add_session_args, require_endpoint, serve, zenoh_config_from_args
+from .faults import INJECT_ENV
 from .keys import validate_run_id
 from .wire import secret_from_hex
 
 __all__ = ["agent_main", "build_parser", "parse_agent_ids", "load_secret", "SECRET_ENV"]
 
 SECRET_ENV = "BIPFORM_SECRET"
-INJECT_ENV = "BIPFORM_INJECT"  # = runtime.INJECT_ENV (runtime imports zenoh: not here)
 
 
 def parse_agent_ids(text: str) -> list[int]:
@@ -135,7 +135,7 @@ def _parse_inject(text: str | None, source: str):
     """The InjectSpec of ``text`` (None: off); ValueError on a bad spec."""
     if text is None or text.strip().lower() in ("", "off", "none"):
         return None
-    from .runtime import InjectSpec
+    from .faults import InjectSpec
 
     return InjectSpec.parse(text, source=source)
 
@@ -149,10 +149,7 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
         ids = parse_agent_ids(args.agent)
         if args.join_timeout <= 0:
             raise ValueError("--join-timeout: expected a positive number of seconds")
-        if not args.connect and args.config is None and not args.multicast:
-            raise ValueError(
-                "--connect ENDPOINT is required (or -c CONFIG, or --multicast-scouting)"
-            )
+        require_endpoint(args)
         secret = _secret(args)
         inject_text = args.inject if args.inject is not None else os.environ.get(INJECT_ENV)
         source = "--inject" if args.inject is not None else INJECT_ENV
@@ -165,20 +162,10 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
         return 1
 
     # imported here so that usage errors stay fast and zenoh-free
-    from .runtime import PeerProcess, default_listen, make_zenoh_config
+    from .runtime import PeerProcess
 
     try:
-        listen = args.listen
-        mode = args.mode or "peer"
-        if listen is None and args.config is None and mode == "peer":
-            listen = default_listen(args.connect)
-        conf = make_zenoh_config(
-            mode=args.mode,
-            connect=args.connect,
-            listen=listen,
-            config_file=args.config,
-            multicast_scouting=args.multicast,
-        )
+        conf = zenoh_config_from_args(args)
         log = (lambda msg: None) if args.quiet else None
         proc = PeerProcess(
             args.run,

@@ -50,487 +50,40 @@ End
 
 from __future__ import annotations
 
-import heapq
-import json
-import math
 import os
 import queue
-import random
-import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, NoReturn
 
 import numpy as np
 import zenoh
 
-from ...errors import BipformError, PeerError, ProtocolError
+from ...errors import PeerError, ProtocolError
 from ..control.laws import AgentConfig, AgentController
+from .faults import InjectedPublisher, Injector, InjectSpec, self_stop
+from .hosted import Hosted, meas_stream
+from .join import EV_ALIVE, EV_CTL, EV_SIGNAL, Interrupted, Joiner
 from .keys import RunKeys
-from .wire import (
-    FLAG_REPEAT,
-    VERSION,
-    FloatEncoder,
-    FloatStream,
-    Kind,
-    Signer,
-    Verifier,
-    check_version,
-)
+from .session import close_session
+from .wire import FLAG_REPEAT, VERSION, Kind, Signer, Verifier, check_version
 
-__all__ = [
-    "PeerProcess",
-    "make_zenoh_config",
-    "load_zenoh_configs",
-    "close_session",
-    "default_listen",
-    "queue_callback",
-    "token_callback",
-    "EXIT_OK",
-    "EXIT_ERROR",
-    "INJECT_ENV",
-    "InjectSpec",
-    "Injector",
-    "InjectedPublisher",
-]
+__all__ = ["EXIT_ERROR", "EXIT_OK", "PeerProcess"]
 
 EXIT_OK = 0
 EXIT_ERROR = 1
 
-# queue event tags
+# queue event tags (the join's: agents/peer/join.py)
 _EV_MEAS = 1
 _EV_ETA = 2
-_EV_CTL = 3
-_EV_ALIVE = 4
-_EV_SIGNAL = 5
-_EV_REPLY = 6
-_EV_REPLY_DONE = 7
+_EV_CTL = EV_CTL
+_EV_ALIVE = EV_ALIVE
+_EV_SIGNAL = EV_SIGNAL
 _EV_FAILED = 8  # direct mode: the callback's controller failed (self._failure holds it)
-
-_LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
-
-#: the environment variable read by ``bipform agent`` / ``bipform run`` when ``--inject`` is
-#: not given; ZenohTransport sets it for the agents it spawns
-INJECT_ENV = "BIPFORM_INJECT"
-
-
-def default_listen(connect: Sequence[str]) -> list[str]:
-    """The listen endpoint of a peer that was given none: an ephemeral port on loopback when
-    every connect endpoint is loopback, else on all interfaces (peers must listen so that
-    Zenoh's gossip can mesh them; peers do not route for each other)."""
-    hosts = []
-    for ep in connect:
-        rest = ep.split("/", 1)[-1]
-        hosts.append(rest.rsplit(":", 1)[0])
-    if hosts and all(h in _LOOPBACK_HOSTS for h in hosts):
-        return ["tcp/127.0.0.1:0"]
-    return ["tcp/0.0.0.0:0"]
-
-
-#: one Zenoh JSON5 config file, or several layered in order
-ConfigFiles = str | os.PathLike | Sequence[str | os.PathLike]
-
-
-def _config_paths(config_file: ConfigFiles | None) -> list[Path]:
-    if config_file is None:
-        return []
-    if isinstance(config_file, (str, os.PathLike)):
-        return [Path(config_file)]
-    return [Path(f) for f in config_file]
-
-
-def _read_config(path: Path) -> zenoh.Config:
-    if not path.is_file():
-        raise BipformError(f"zenoh config {path}: no such file")
-    try:
-        return zenoh.Config.from_file(str(path))
-    except Exception as exc:  # zenoh raises its own ZError
-        raise BipformError(f"zenoh config {path}: {exc}") from exc
-
-
-def _differences(value: Any, default: Any, path: str) -> list[tuple[str, Any]]:
-    """(path, value) of every leaf of ``value`` that differs from ``default``."""
-    if isinstance(value, dict) and isinstance(default, dict):
-        out: list[tuple[str, Any]] = []
-        for key, sub in value.items():
-            out += _differences(sub, default.get(key), f"{path}/{key}" if path else key)
-        return out
-    return [] if value == default else [(path, value)]
-
-
-def load_zenoh_configs(config_file: ConfigFiles) -> zenoh.Config:
-    """Zenoh's parse of one JSON5 config file, or of several layered in order.
-
-    One file is passed to Zenoh unchanged (``zenoh.Config.from_file``). With several, each
-    later file sets what it changes from Zenoh's defaults on top of the earlier ones (e.g.
-    a TLS file, then ``specs/zenoh/acl_agents.json5``).
-    """
-    paths = _config_paths(config_file)
-    if not paths:
-        raise BipformError("zenoh config: expected at least one file")
-    conf = _read_config(paths[0])
-    if len(paths) > 1:
-        default = json.loads(str(zenoh.Config()))
-        for path in paths[1:]:
-            layer = json.loads(str(_read_config(path)))
-            for key, value in _differences(layer, default, ""):
-                try:
-                    conf.insert_json5(key, json.dumps(value))
-                except Exception as exc:  # zenoh.ZError
-                    raise BipformError(f"zenoh config {path}: {key}: {exc}") from exc
-    return conf
-
-
-def make_zenoh_config(
-    *,
-    mode: str | None = None,
-    connect: Sequence[str] = (),
-    listen: Sequence[str] | None = None,
-    config_file: ConfigFiles | None = None,
-    multicast_scouting: bool | None = None,
-) -> zenoh.Config:
-    """A Zenoh config following zenoh-python's example flags.
-
-    Without a config file: ``mode`` (default "peer"), multicast scouting off unless asked
-    for, ``listen`` as given. With a config file (or several, layered in order: see
-    :func:`load_zenoh_configs`), only what is given here overrides it. ``listen=None``
-    leaves listening to the file (or Zenoh's default); pass a list to set it.
-    """
-    if _config_paths(config_file):
-        conf = load_zenoh_configs(config_file)  # type: ignore[arg-type]
-    else:
-        conf = zenoh.Config()
-        mode = mode or "peer"
-        if multicast_scouting is None:
-            multicast_scouting = False
-    if mode is not None:
-        if mode not in ("peer", "client", "router"):
-            raise BipformError(f"zenoh mode: expected peer, client or router, got {mode!r}")
-        conf.insert_json5("mode", json.dumps(mode))
-    if multicast_scouting is not None:
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if listen is not None:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    return conf
-
-
-def close_session(session: zenoh.Session, wait: float = 1.0) -> None:
-    """Close ``session``, waiting at most ``wait`` seconds.
-
-    With a link that went down (a host cut off) Zenoh's close waits for the lease (10 s by
-    default); the run is over by then, so the rest of the close is left to a daemon thread
-    and the process may exit."""
-    done = threading.Event()
-
-    def close() -> None:
-        try:
-            session.close()
-        except Exception:  # noqa: BLE001 - already closed / runtime gone
-            pass
-        finally:
-            done.set()
-
-    threading.Thread(target=close, name="zenoh-close", daemon=True).start()
-    done.wait(wait)
-
-
-# -- fault injection -------------------------------------------------------------------------
-_INJECT_KEYS = ("delay", "jitter", "reorder", "duplicate", "seed", "stop", "resume")
-_INJECT_SYNTAX = (
-    "delay=MS[,jitter=MS][,reorder=P][,duplicate=P][,seed=S][,stop=K[,resume=MS]] or off"
-)
-
-
-@dataclass(frozen=True)
-class InjectSpec:
-    """What ``--inject`` (or ``$BIPFORM_INJECT``) asks of one process's outgoing messages.
-
-    Text form ``delay=MS,jitter=MS,reorder=P,duplicate=P,seed=S,stop=K,resume=MS`` (every
-    key optional, milliseconds in the text, seconds here):
-
-    delay, jitter : every message is put ``delay + U(0, jitter)`` after the worker asked
-        for it; the messages of one key keep their order (Zenoh delivers a key's messages in
-        order; the protocol's stream rule, specs/protocol.md 8.2, relies on it).
-    reorder : probability that a message is held back by a further ``delay + jitter + 1 ms``
-        so that messages put after it on other keys overtake it.
-    duplicate : probability that a message is put twice (the copy right after it).
-    seed : seeds the draws (with the process's role), so a run's injection repeats.
-    stop, resume : agent processes only: after putting U(stop), as soon as MEAS(stop + 1)
-        is in (the orchestrator has U(stop)), the process stops itself (SIGSTOP) before it
-        computes eta(stop + 1); with ``resume`` a helper process continues it (SIGCONT) that
-        many ms later, else something else must (``kill -CONT <pid>``).
-    """
-
-    delay: float = 0.0
-    jitter: float = 0.0
-    reorder: float = 0.0
-    duplicate: float = 0.0
-    seed: int | None = None
-    stop: int | None = None
-    resume: float | None = None
-
-    @property
-    def shapes_traffic(self) -> bool:
-        """True when messages go through an :class:`Injector` (not only a stop)."""
-        return bool(self.delay or self.jitter or self.reorder or self.duplicate)
-
-    @classmethod
-    def parse(cls, text: str | None, *, source: str = "--inject") -> InjectSpec | None:
-        """The spec of ``text``; None for None, "", "off" or "none". Raises ValueError."""
-        if text is None:
-            return None
-        t = text.strip()
-        if t.lower() in ("", "off", "none"):
-            return None
-        got: dict[str, float | int] = {}
-        for part in t.split(","):
-            part = part.strip()
-            if not part:
-                continue
-            key, sep, val = part.partition("=")
-            key, val = key.strip(), val.strip()
-            if not sep or key not in _INJECT_KEYS:
-                raise ValueError(f"{source}: expected {_INJECT_SYNTAX}, got {part!r}")
-            if key in got:
-                raise ValueError(f"{source}: {key} given twice")
-            try:
-                num: float | int = int(val) if key in ("seed", "stop") else float(val)
-            except ValueError:
-                kind = "an integer" if key in ("seed", "stop") else "a number"
-                raise ValueError(f"{source}: {key}: expected {kind}, got {val!r}") from None
-            if key in ("delay", "jitter", "resume"):
-                if not (math.isfinite(num) and 0 <= num <= 600_000):
-                    raise ValueError(f"{source}: {key}: expected 0..600000 ms, got {val}")
-                if key == "resume" and num <= 0:
-                    raise ValueError(f"{source}: resume: expected ms > 0, got {val}")
-            elif key in ("reorder", "duplicate"):
-                if not (math.isfinite(num) and 0 <= num <= 1):
-                    raise ValueError(f"{source}: {key}: expected a probability 0..1, got {val}")
-            elif num < 0:
-                raise ValueError(f"{source}: {key}: expected an integer >= 0, got {val}")
-            got[key] = num
-        if "resume" in got and "stop" not in got:
-            raise ValueError(f"{source}: resume needs stop=K")
-        spec = cls(
-            delay=float(got.get("delay", 0.0)) / 1000.0,
-            jitter=float(got.get("jitter", 0.0)) / 1000.0,
-            reorder=float(got.get("reorder", 0.0)),
-            duplicate=float(got.get("duplicate", 0.0)),
-            seed=None if "seed" not in got else int(got["seed"]),
-            stop=None if "stop" not in got else int(got["stop"]),
-            resume=None if "resume" not in got else float(got["resume"]) / 1000.0,
-        )
-        if not spec.shapes_traffic and spec.stop is None:
-            return None
-        return spec
-
-    def text(self) -> str:
-        """The text form (``parse(spec.text()) == spec``)."""
-        parts = []
-        for key in _INJECT_KEYS:
-            v = getattr(self, key)
-            if v is None or (key not in ("seed", "stop") and v == 0):
-                continue
-            if key in ("delay", "jitter", "resume"):
-                parts.append(f"{key}={v * 1000.0:g}")
-            else:
-                parts.append(f"{key}={v:g}" if isinstance(v, float) else f"{key}={v}")
-        return ",".join(parts) or "off"
-
-
-class Injector:
-    """Puts this process's outgoing messages late, out of order and twice (fault injection).
-
-    :meth:`put` takes the key and a function that sends the message; a daemon thread calls
-    it when the message is due. The messages of one key keep their order. Counts:
-    ``messages`` (put through here), ``delayed`` (put > 0 s late), ``held_back`` (drawn for
-    reordering), ``overtaken`` (sent after a message that was put later), ``duplicated``,
-    ``max_delay_ms``.
-    """
-
-    def __init__(self, spec: InjectSpec, role: str) -> None:
-        self.spec = spec
-        self._rng = (
-            random.Random(f"bipform-inject/{spec.seed}/{role}")
-            if spec.seed is not None
-            else random.Random()
-        )
-        self._heap: list[tuple[float, int, Callable[[], None]]] = []
-        self._seq = 0
-        self._sent_seq = -1
-        self._in_flight = 0
-        self._last_due: dict[str, float] = {}
-        self._cv = threading.Condition()
-        self._closed = False
-        self.counts: dict[str, Any] = {
-            "messages": 0,
-            "delayed": 0,
-            "held_back": 0,
-            "overtaken": 0,
-            "duplicated": 0,
-            "max_delay_ms": 0.0,
-        }
-        self._thread = threading.Thread(target=self._run, name="bipform-inject", daemon=True)
-        self._thread.start()
-
-    def put(self, key: str, send: Callable[[], None]) -> None:
-        s, rng, c = self.spec, self._rng, self.counts
-        now = time.monotonic()
-        with self._cv:
-            d = s.delay + (rng.random() * s.jitter if s.jitter else 0.0)
-            if s.reorder and rng.random() < s.reorder:
-                d += s.delay + s.jitter + 0.001
-                c["held_back"] += 1
-            due = max(now + d, self._last_due.get(key, 0.0))
-            self._push(due, send)
-            if s.duplicate and rng.random() < s.duplicate:
-                due += rng.random() * s.jitter if s.jitter else 0.0
-                self._push(due, send)
-                c["duplicated"] += 1
-            self._last_due[key] = due
-            c["messages"] += 1
-            late = due - now
-            if late > 0:
-                c["delayed"] += 1
-                c["max_delay_ms"] = max(c["max_delay_ms"], round(late * 1000.0, 3))
-            self._cv.notify_all()
-
-    def _push(self, due: float, send: Callable[[], None]) -> None:
-        heapq.heappush(self._heap, (due, self._seq, send))
-        self._seq += 1
-        self._in_flight += 1
-
-    def _run(self) -> None:
-        while True:
-            with self._cv:
-                while True:
-                    if self._heap:
-                        wait = self._heap[0][0] - time.monotonic()
-                        if wait <= 0:
-                            _, seq, send = heapq.heappop(self._heap)
-                            break
-                        self._cv.wait(wait)
-                    elif self._closed:
-                        return
-                    else:
-                        self._cv.wait()
-                if seq < self._sent_seq:
-                    self.counts["overtaken"] += 1
-                self._sent_seq = max(self._sent_seq, seq)
-            try:
-                send()
-            except Exception:  # noqa: BLE001 - the session went away: nothing to send to
-                pass
-            with self._cv:
-                self._in_flight -= 1
-                self._cv.notify_all()
-
-    def flush(self, timeout: float) -> bool:
-        """Wait (bounded) until every message put so far has been sent."""
-        deadline = time.monotonic() + timeout
-        with self._cv:
-            while self._in_flight > 0:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self._cv.wait(left)
-        return True
-
-    def close(self, timeout: float = 1.0) -> None:
-        """Send what is pending (bounded by ``timeout``), then stop the thread."""
-        self.flush(timeout)
-        with self._cv:
-            self._closed = True
-            self._heap.clear()
-            self._cv.notify_all()
-
-
-class InjectedPublisher:
-    """A publisher whose puts go through an :class:`Injector` (same ``put`` / ``undeclare``)."""
-
-    def __init__(self, pub: Any, key: str, injector: Injector) -> None:
-        self._pub = pub
-        self._key = key
-        self._inj = injector
-
-    def put(self, data: bytes) -> None:
-        pub = self._pub
-        self._inj.put(self._key, lambda: pub.put(data))
-
-    def undeclare(self) -> None:
-        self._pub.undeclare()
-
-
-_RESUME_HELPER = (
-    "import os, signal, sys, time\n"
-    "pid, due = int(sys.argv[1]), float(sys.argv[2])\n"
-    "time.sleep(max(due - time.monotonic(), 0.0))\n"
-    "if os.getppid() == pid:\n"
-    "    os.kill(pid, signal.SIGCONT)\n"
-)
-
-
-def queue_callback(q: queue.SimpleQueue, tag: int, slot: int) -> zenoh.handlers.Callback:
-    """A subscriber callback on Zenoh's own thread: ``(tag, slot, payload bytes)`` onto ``q``."""
-    put = q.put
-
-    def on_sample(sample: zenoh.Sample) -> None:
-        put((tag, slot, sample.payload.to_bytes()))
-
-    return zenoh.handlers.Callback(on_sample, indirect=False)
-
-
-def _meas_stream(v: Verifier, cfg: AgentConfig) -> FloatStream:
-    """Agent ``cfg.i``'s MEAS checker: x_i(k) (law 16), or y_i(k-1) and none at k = 0 (law 50)."""
-    if cfg.law == "state":
-        return v.float_stream(Kind.MEAS, 0, cfg.i, int(cfg.K1.shape[1]))
-    p = 0 if cfg.C is None else int(cfg.C.shape[0])
-
-    def n_floats(k: int) -> int:
-        return 0 if k == 0 else p
-
-    return v.float_stream(Kind.MEAS, 0, cfg.i, p, n_floats=n_floats)
-
-
-@dataclass
-class _Hosted:
-    """One hosted agent: its keys, configuration, controller and verifier."""
-
-    cfg: AgentConfig
-    ctl: AgentController
-    verifier: Verifier
-    pub_eta: Any
-    pub_u: Any
-    neighbours: tuple[int, ...]
-    join_need: frozenset[int]
-    # the step path's checkers and encoders (agents/peer/wire.py FloatStream / FloatEncoder)
-    eta_in: dict[int, FloatStream]
-    meas_in: FloatStream
-    u_out: FloatEncoder
-    eta_out: FloatEncoder
-    meas: dict[int, np.ndarray | None] = field(default_factory=dict)
-    etas: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)
-    u_sent: bool = False
-    ready_sent: bool = False
-    # link policies (specs/protocol.md section 10): j -> (on_timeout, timeout s)
-    timeouts: dict[int, tuple[str, float]] = field(default_factory=dict)
-    wait_since: float | None = None  # when U(k) was put with eta_j(k) of a timed link missing
-    expired: set[int] = field(default_factory=set)  # hold-last links past their timeout at k
-    last: dict[int, tuple[int, np.ndarray]] = field(default_factory=dict)  # hold-last: k', eta_j
-    held: dict[int, list[tuple[int, int]]] = field(default_factory=dict)  # j -> [(k, k')]
-
-    @property
-    def i(self) -> int:
-        return self.cfg.i
 
 
 class PeerProcess:
@@ -581,7 +134,7 @@ class PeerProcess:
         self._log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._proc_verifier = Verifier(secret, run_id, role="agent process")
-        self._hosted: list[_Hosted] = []
+        self._hosted: list[Hosted] = []
         self._eta_subs: dict[int, list[int]] = {}  # node j -> hosted slots with j as in-link
         self._local_ids: frozenset[int] = frozenset(self.agent_ids)
         self._pending: deque[tuple[int, int, bytes]] = deque()
@@ -624,7 +177,7 @@ class PeerProcess:
             except _ControllerFailed as failed:
                 self._linger(5.0)  # let the orchestrator read the ERROR and answer
                 raise failed.error from failed.error.__cause__
-        except _Interrupted as stop:
+        except Interrupted as stop:
             self.exit_reason = f"signal {stop.signum}"
             self._log(f"bipform {self.name}: stopped by signal {stop.signum}")
             return 128 + stop.signum
@@ -652,29 +205,12 @@ class PeerProcess:
         s = self._session
         assert s is not None
         deadline = time.monotonic() + self.join_timeout
-        self._keep.append(
-            s.declare_subscriber(self.keys.control, queue_callback(self._q, _EV_CTL, 0))
+        joiner = Joiner(
+            s, self.keys, self._q, self._get, name=self.name, join_timeout=self.join_timeout
         )
-        self._keep.append(
-            s.liveliness().declare_subscriber(
-                self.keys.alive_orchestrator, token_callback(self._q, _EV_ALIVE), history=True
-            )
-        )
-        alive = False
-        while not alive:
-            ev = self._get(deadline)
-            if ev is None:
-                raise PeerError(
-                    f"{self.name}: no orchestrator for run {self.keys.run_id!r} within "
-                    f"{self.join_timeout:g} s (is it running? are the connect endpoints right?)"
-                )
-            tag, val, _ = ev
-            if tag == _EV_SIGNAL:
-                raise _Interrupted(val)
-            if tag == _EV_ALIVE:
-                alive = val == 1
-            # control messages before the configuration are ignored (probes repeat)
-        self._setup([self._fetch_config(i, deadline) for i in self.agent_ids])
+        self._keep += joiner.watch()
+        joiner.await_orchestrator(deadline)
+        self._setup([self._fetch_config(joiner, i, deadline) for i in self.agent_ids])
         self._log(
             f"bipform {self.name}: joined run {self.keys.run_id} "
             f"(in-links {', '.join(self._links_text(h.cfg) for h in self._hosted)})"
@@ -684,9 +220,7 @@ class PeerProcess:
     def _links_text(cfg: AgentConfig) -> str:
         return f"{cfg.i}<-[" + " ".join(f"{j}:{w:+g}" for j, w in cfg.in_links) + "]"
 
-    def _fetch_config(self, i: int, deadline: float) -> AgentConfig:
-        s = self._session
-        assert s is not None
+    def _fetch_config(self, joiner: Joiner, i: int, deadline: float) -> AgentConfig:
         join = self.signer.json(
             Kind.JOIN,
             i,
@@ -701,57 +235,31 @@ class PeerProcess:
             },
         )
         verifier = Verifier(self._secret, self.keys.run_id, role="agent")
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise PeerError(
-                    f"agent {i}: no configuration from {self.keys.config(i)} within "
-                    f"{self.join_timeout:g} s"
-                )
-            s.get(
-                self.keys.config(i),
-                zenoh.handlers.Callback(_reply_cb(self._q), _done_cb(self._q), indirect=False),
-                payload=join,
-                timeout=min(remaining, 5.0),
-            )
-            errors: list[str] = []
-            cfg: AgentConfig | None = None
-            while True:
-                ev = self._get(deadline + 1.0)
-                if ev is None:
-                    break
-                tag, val, data = ev
-                if tag == _EV_SIGNAL:
-                    raise _Interrupted(val)
-                if tag == _EV_REPLY_DONE:
-                    break
-                if tag != _EV_REPLY:
-                    continue
-                if data[:1] == b"E":
-                    errors.append(data[1:].decode("utf-8", "replace"))
-                    continue
-                body = data[1:]
-                check_version(body, peer="orchestrator", me=f"agent {i}")
-                msg = verifier.verify(body, kinds=Kind.CONFIG, sender=0, subject=i)
-                if msg is None or msg.obj is None:
-                    errors.append(f"configuration reply rejected ({verifier.last_reason})")
-                    continue
-                try:
-                    cfg = AgentConfig.from_json(msg.obj["config"])
-                except (KeyError, TypeError, ValueError) as exc:
-                    raise ProtocolError(
-                        f"agent {i}: unusable configuration from the orchestrator: {exc!r}"
-                    ) from exc
-            if cfg is not None:
-                if cfg.i != i:
-                    raise ProtocolError(
-                        f"agent {i}: orchestrator sent the configuration of agent {cfg.i}"
-                    )
-                return cfg
-            if errors:
-                raise PeerError(f"agent {i}: orchestrator refused to configure it: {errors[0]}")
-            # no queryable answered yet: the orchestrator is still coming up
-            time.sleep(0.05)
+
+        def accept(body: bytes) -> tuple[AgentConfig | None, str | None]:
+            check_version(body, peer="orchestrator", me=f"agent {i}")
+            msg = verifier.verify(body, kinds=Kind.CONFIG, sender=0, subject=i)
+            if msg is None or msg.obj is None:
+                return None, f"configuration reply rejected ({verifier.last_reason})"
+            try:
+                return AgentConfig.from_json(msg.obj["config"]), None
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ProtocolError(
+                    f"agent {i}: unusable configuration from the orchestrator: {exc!r}"
+                ) from exc
+
+        cfg = joiner.query(
+            self.keys.config(i),
+            join,
+            deadline,
+            accept,
+            no_answer=f"agent {i}: no configuration from {self.keys.config(i)} within "
+            f"{self.join_timeout:g} s",
+            refused=f"agent {i}: orchestrator refused to configure it",
+        )
+        if cfg.i != i:
+            raise ProtocolError(f"agent {i}: orchestrator sent the configuration of agent {cfg.i}")
+        return cfg
 
     def _setup(self, configs: list[AgentConfig]) -> None:
         s = self._session
@@ -763,7 +271,7 @@ class PeerProcess:
             h = int(cfg.eta0.shape[0])
             n_x = 0 if cfg.xhat0 is None else int(cfg.xhat0.shape[0])
             v = Verifier(self._secret, self.keys.run_id, role=f"agent {cfg.i}")
-            hosted = _Hosted(
+            hosted = Hosted(
                 cfg=cfg,
                 ctl=AgentController(cfg),
                 verifier=v,
@@ -776,7 +284,7 @@ class PeerProcess:
                 neighbours=cfg.neighbours,
                 join_need=frozenset(j for j in cfg.neighbours if j != 0),
                 eta_in={j: v.float_stream(Kind.ETA, j, j, h) for j in cfg.neighbours},
-                meas_in=_meas_stream(v, cfg),
+                meas_in=meas_stream(v, cfg),
                 u_out=self.signer.float_stream(Kind.U, cfg.i, cfg.i, cfg.m + h + n_x),
                 eta_out=self.signer.float_stream(Kind.ETA, cfg.i, cfg.i, h),
                 timeouts={j: (p, t) for j, p, t in cfg.link_policy if j in cfg.neighbours},
@@ -929,7 +437,7 @@ class PeerProcess:
                 self._log(f"error: bipform {self.name}: {self.exit_reason}")
                 return EXIT_ERROR
         elif tag == _EV_SIGNAL:
-            raise _Interrupted(val)
+            raise Interrupted(val)
         elif tag == _EV_FAILED:
             assert self._failure is not None
             raise self._failure
@@ -965,7 +473,7 @@ class PeerProcess:
             return EXIT_OK
         return None
 
-    def _maybe_ready(self, h: _Hosted) -> None:
+    def _maybe_ready(self, h: Hosted) -> None:
         if self._started or not self._probed or h.ctl.k != 0:
             return
         have = h.etas.get(0, {})
@@ -990,18 +498,7 @@ class PeerProcess:
             "process": self._proc_verifier.counts(),
             "pid": os.getpid(),
         }
-        links = {
-            str(h.i): {
-                str(j): {
-                    "held": len(h.held.get(j, ())),
-                    "steps": [k for k, _ in h.held.get(j, ())],
-                    "used": [kp for _, kp in h.held.get(j, ())],
-                }
-                for j in h.timeouts
-            }
-            for h in self._hosted
-            if h.timeouts
-        }
+        links = {str(h.i): h.link_report() for h in self._hosted if h.timeouts}
         if links:
             obj["links"] = links
         inject = self.inject_counts()
@@ -1021,7 +518,7 @@ class PeerProcess:
         out.update(self._stopped)
         return out
 
-    def _publish_eta(self, h: _Hosted, k: int, eta: np.ndarray, flags: int = 0) -> None:
+    def _publish_eta(self, h: Hosted, k: int, eta: np.ndarray, flags: int = 0) -> None:
         if flags:
             data = self.signer.floats(Kind.ETA, h.i, h.i, k, eta, flags=flags)
         else:
@@ -1041,7 +538,7 @@ class PeerProcess:
         if h.i in self._eta_subs:  # hosted out-neighbours: same bytes, delivered in-process
             self._pending.append((_EV_ETA, h.i, data))
 
-    def _on_eta(self, h: _Hosted, j: int, data: bytes) -> None:
+    def _on_eta(self, h: Hosted, j: int, data: bytes) -> None:
         k0 = h.ctl.k
         got = h.eta_in[j].verify(data, k0, k0 + 2)
         if got is None:
@@ -1056,7 +553,7 @@ class PeerProcess:
             self._maybe_ready(h)
         self._advance(h)
 
-    def _on_meas(self, h: _Hosted, data: bytes) -> None:
+    def _on_meas(self, h: Hosted, data: bytes) -> None:
         k0 = h.ctl.k
         got = h.meas_in.verify(data, k0, k0 + 1)
         if got is None:
@@ -1066,7 +563,7 @@ class PeerProcess:
         h.meas[k] = values if values.size else None
         self._advance(h)
 
-    def _advance(self, h: _Hosted) -> None:
+    def _advance(self, h: Hosted) -> None:
         ctl = h.ctl
         while True:
             k = ctl.k
@@ -1087,16 +584,24 @@ class PeerProcess:
                 # this process before eta(K+1) is computed
                 if k + 1 not in h.meas:
                     return
-                self._self_stop(k)
+                self._stop_at = None
+                assert self.inject is not None
+                self._stopped = self_stop(self.inject, k, self._log, self.name)
             have = h.etas.get(k)
             # the keys of etas[k] are in-neighbours (one verified stream each): all are in
             # when there are as many
             if have is None or len(have) < len(h.neighbours):
                 if not h.expired:
                     return
-                states = self._with_held(h, k, have or {})
+                states, held = h.with_held(k, have or {})
                 if states is None:
                     return
+                for j, kp in held:
+                    self._log(
+                        f"bipform agent {h.i}: step {k}: no eta_{j}({k}) on link {j} -> {h.i} "
+                        f"within {h.timeouts[j][1]:g} s: holding eta_{j}({kp}) "
+                        "(on_timeout = hold-last)"
+                    )
             else:
                 states = have
             try:
@@ -1106,62 +611,21 @@ class PeerProcess:
             genuine = h.etas.pop(k, None) or {}
             h.u_sent = False
             if h.timeouts:
-                for j, (policy, _) in h.timeouts.items():
-                    if policy == "hold-last" and j in genuine:
-                        h.last[j] = (k, genuine[j])
-                h.wait_since = None
-                h.expired.clear()
+                h.observed(k, genuine)
             self._publish_eta(h, k + 1, eta)
 
     # -- link policies (specs/protocol.md section 10) ---------------------------------------
-    def _with_held(
-        self, h: _Hosted, k: int, have: dict[int, np.ndarray]
-    ) -> dict[int, np.ndarray] | None:
-        """The states of step k with the last eta_j of every expired hold-last link j whose
-        eta_j(k) is missing; None while another in-link is still awaited."""
-        states = dict(have)
-        held: list[tuple[int, int]] = []
-        for j in h.neighbours:
-            if j in states:
-                continue
-            if j not in h.expired or j not in h.last:
-                return None
-            kp, states[j] = h.last[j]
-            held.append((j, kp))
-        for j, kp in held:
-            h.held.setdefault(j, []).append((k, kp))
-            self._log(
-                f"bipform agent {h.i}: step {k}: no eta_{j}({k}) on link {j} -> {h.i} within "
-                f"{h.timeouts[j][1]:g} s: holding eta_{j}({kp}) (on_timeout = hold-last)"
-            )
-        return states
-
     def _link_deadline(self) -> float | None:
         """The earliest moment a link timer of a hosted agent runs out (None: none runs)."""
-        best: float | None = None
-        for h in self._hosted:
-            if h.wait_since is None:
-                continue
-            have = h.etas.get(h.ctl.k, {})
-            for j, (_, t) in h.timeouts.items():
-                if j in have or j in h.expired:
-                    continue
-                due = h.wait_since + t
-                if best is None or due < best:
-                    best = due
-        return best
+        due = [d for h in self._hosted if (d := h.link_deadline()) is not None]
+        return min(due) if due else None
 
     def _check_links(self) -> None:
         now = time.monotonic()
         for h in self._hosted:
-            if h.wait_since is None:
-                continue
+            out = h.run_out(now)
             k = h.ctl.k
-            have = h.etas.get(k, {})
-            changed = False
-            for j, (policy, t) in h.timeouts.items():
-                if j in have or j in h.expired or now < h.wait_since + t:
-                    continue
+            for j, policy, t in out:
                 if policy == "abort" or j not in h.last:
                     self._fail_text(
                         h,
@@ -1172,48 +636,13 @@ class PeerProcess:
                         + ")",
                     )
                 h.expired.add(j)
-                changed = True
-            if changed:
+            if out:
                 self._advance(h)
 
-    def _self_stop(self, k: int) -> None:
-        """``--inject stop=K``: stop this process (SIGSTOP) between U(K) and eta(K+1)."""
-        self._stop_at = None
-        spec = self.inject
-        assert spec is not None
-        helper = None
-        if spec.resume is not None:
-            helper = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-c",
-                    _RESUME_HELPER,
-                    str(os.getpid()),
-                    repr(time.monotonic() + spec.resume),
-                ],
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-                close_fds=True,
-            )
-        self._log(
-            f"bipform {self.name}: step {k}: stopping this process (SIGSTOP, --inject stop={k})"
-            + (f"; resumed in {spec.resume * 1000:g} ms" if spec.resume else "")
-        )
-        t0 = time.monotonic()
-        os.kill(os.getpid(), signal.SIGSTOP)
-        stopped = time.monotonic() - t0
-        if helper is not None:
-            try:
-                helper.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                helper.kill()
-        self._stopped = {"stopped_at": k, "stopped_s": round(stopped, 4)}
-
-    def _fail(self, h: _Hosted, k: int, exc: Exception) -> NoReturn:
+    def _fail(self, h: Hosted, k: int, exc: Exception) -> NoReturn:
         self._fail_text(h, k, f"{type(exc).__name__}: {exc}", exc)
 
-    def _fail_text(self, h: _Hosted, k: int, text: str, exc: Exception | None = None) -> NoReturn:
+    def _fail_text(self, h: Hosted, k: int, text: str, exc: Exception | None = None) -> NoReturn:
         h.pub_u.put(self.signer.json(Kind.ERROR, h.i, h.i, k, {"error": text, "step": k}))
         error = PeerError(f"agent {h.i}: step {k}: {text}")
         error.__cause__ = exc
@@ -1245,41 +674,3 @@ class _ControllerFailed(Exception):
     def __init__(self, error: PeerError) -> None:
         super().__init__(str(error))
         self.error = error
-
-
-class _Interrupted(Exception):
-    def __init__(self, signum: int) -> None:
-        super().__init__(f"signal {signum}")
-        self.signum = signum
-
-
-def token_callback(q: queue.SimpleQueue, tag: int) -> zenoh.handlers.Callback:
-    """A liveliness callback: ``(tag, 1 | 0, key)`` onto ``q`` as a token appears | goes."""
-    put, PUT = q.put, zenoh.SampleKind.PUT
-
-    def on_token(sample: zenoh.Sample) -> None:
-        put((tag, 1 if sample.kind == PUT else 0, str(sample.key_expr)))
-
-    return zenoh.handlers.Callback(on_token, indirect=False)
-
-
-def _reply_cb(q: queue.SimpleQueue) -> Callable[[zenoh.Reply], None]:
-    def on_reply(reply: zenoh.Reply) -> None:
-        q.put((_EV_REPLY, 0, _reply_bytes(reply)))
-
-    return on_reply
-
-
-def _done_cb(q: queue.SimpleQueue) -> Callable[[], None]:
-    def on_done() -> None:
-        q.put((_EV_REPLY_DONE, 0, b""))
-
-    return on_done
-
-
-def _reply_bytes(reply: zenoh.Reply) -> bytes:
-    """b"O" + payload for an ok reply, b"E" + error text for an error reply."""
-    if reply.ok is not None:
-        return b"O" + reply.ok.payload.to_bytes()
-    err = reply.err
-    return b"E" + (err.payload.to_bytes() if err is not None else b"error")

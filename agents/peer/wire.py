@@ -164,6 +164,9 @@ __all__ = [
     "Signer",
     "Verifier",
     "hkdf_sha256",
+    "is_kind_at_step",
+    "peek_kind",
+    "step_tag",
     "run_key",
     "run_tag",
     "peek_version",
@@ -305,6 +308,24 @@ def peek_version(data: bytes) -> int | None:
     if len(data) < 6 or data[:4] != MAGIC:
         return None
     return data[4]
+
+
+def peek_kind(data: bytes) -> int:
+    """The kind byte of ``data`` (0 when it is too short to hold one), to route a message
+    before it is verified: never trust it before :class:`Verifier` has."""
+    return data[5] if len(data) > 6 else 0
+
+
+def step_tag(k: int) -> bytes:
+    """The bytes of step ``k`` as the header holds them (offset 16, u64), for
+    :func:`is_kind_at_step`."""
+    return _K_PACK(k)
+
+
+def is_kind_at_step(data: bytes, kind: int, tag: bytes) -> bool:
+    """True when the header of ``data`` says kind ``kind`` at the step of ``tag``
+    (:func:`step_tag`): a cheap pre-filter on a receive thread, not a verification."""
+    return len(data) > 24 and data[5] == kind and data[16:24] == tag
 
 
 def check_version(data: bytes, *, peer: str, me: str) -> None:

@@ -6,7 +6,7 @@ The role libcosim's proxy-fmu plays, over Zenoh and the run's authenticated wire
 
 - :class:`RemotePlant` (orchestrator side) implements the master's
   :class:`~bipform.orchestrator.plants.fmu.Plant` interface; its calls travel through the
-  orchestrator's :class:`~bipform.orchestrator.transports.zenoh_transport.ZenohTransport` session
+  orchestrator's :class:`~bipform.orchestrator.transports.zenoh.ZenohTransport` session
   (``ZenohTransport.plant_factory`` makes them for the participants placed on plant hosts).
 - :class:`PlantHost` (``bipform plant-host``) serves one or more FMUs of a run. It steps each
   with :class:`~bipform.orchestrator.plants.fmu.FmuPlant`, the class the master uses for local
@@ -59,7 +59,13 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from ...agents.peer.cli_common import add_session_args, serve
+from ...agents.peer.cli_common import (
+    add_session_args,
+    require_endpoint,
+    serve,
+    zenoh_config_from_args,
+)
+from ...agents.peer.join import EV_ALIVE, EV_CTL, EV_SIGNAL, Interrupted, Joiner
 from ...agents.peer.keys import RunKeys, validate_run_id
 from ...agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version
 from ...errors import BipformError, ParticipantError, PeerError, ProtocolError
@@ -72,12 +78,7 @@ __all__ = ["RemotePlant", "PlantHost", "plant_host_main", "build_parser"]
 EXIT_OK = 0
 EXIT_ERROR = 1
 
-_EV_CALL = 1
-_EV_CTL = 2
-_EV_ALIVE = 3
-_EV_SIGNAL = 4
-_EV_REPLY = 5
-_EV_REPLY_DONE = 6
+_EV_CALL = 1  # the join's tags (EV_CTL, EV_ALIVE, EV_SIGNAL, ...): agents/peer/join.py
 
 _CALLS = frozenset(
     {Kind.PLANT_INIT, Kind.PLANT_OUT, Kind.PLANT_GET, Kind.PLANT_STEP, Kind.PLANT_END}
@@ -266,7 +267,7 @@ class PlantHost:
     run_id : the run to join.
     fmus : ``[(participant name, FMU path), ...]``.
     secret : the run's shared secret (>= 16 bytes).
-    config : the Zenoh config (see :func:`bipform.agents.peer.runtime.make_zenoh_config`).
+    config : the Zenoh config (see :func:`bipform.agents.peer.session.make_zenoh_config`).
     join_timeout : seconds to wait for the orchestrator and the configuration.
     host_name : how the orchestrator's messages name this host (default: the host name).
     log : where progress lines go (default: stderr).
@@ -317,7 +318,7 @@ class PlantHost:
 
     def request_stop(self, signum: int) -> None:
         """Ask the worker to stop (safe from a signal handler)."""
-        self._q.put((_EV_SIGNAL, int(signum), b""))
+        self._q.put((EV_SIGNAL, int(signum), b""))
 
     # ---------------------------------------------------------------------------------------
     def run(self) -> int:
@@ -331,7 +332,7 @@ class PlantHost:
         try:
             self._join()
             return self._loop()
-        except _Interrupted as stop:
+        except Interrupted as stop:
             self.exit_reason = f"signal {stop.signum}"
             self._log(f"bipform {self.name}: stopped by signal {stop.signum}")
             return 128 + stop.signum
@@ -350,7 +351,7 @@ class PlantHost:
                 pass
         self._keep.clear()
         if self._session is not None:
-            from ...agents.peer.runtime import close_session
+            from ...agents.peer.session import close_session
 
             session, self._session = self._session, None
             close_session(session)
@@ -367,31 +368,16 @@ class PlantHost:
     def _join(self) -> None:
         import zenoh
 
-        from ...agents.peer.runtime import queue_callback, token_callback
+        from ...agents.peer.session import queue_callback
 
         s = self._session
         keys = self.keys
         q = self._q
         deadline = time.monotonic() + self.join_timeout
-        self._keep.append(s.declare_subscriber(keys.control, queue_callback(q, _EV_CTL, 0)))
-        self._keep.append(
-            s.liveliness().declare_subscriber(
-                keys.alive_orchestrator, token_callback(q, _EV_ALIVE), history=True
-            )
-        )
-        while True:
-            ev = self._get(deadline)
-            if ev is None:
-                raise PeerError(
-                    f"{self.name}: no orchestrator for run {keys.run_id!r} within "
-                    f"{self.join_timeout:g} s (is it running? are the connect endpoints right?)"
-                )
-            tag, val, _ = ev
-            if tag == _EV_SIGNAL:
-                raise _Interrupted(val)
-            if tag == _EV_ALIVE and val == 1:
-                break
-        plants = self._fetch_config(deadline)
+        joiner = Joiner(s, keys, q, self._get, name=self.name, join_timeout=self.join_timeout)
+        self._keep += joiner.watch()
+        joiner.await_orchestrator(deadline)
+        plants = self._fetch_config(joiner, deadline)
         block = zenoh.CongestionControl.BLOCK
         for srv in self._served:
             cfg = plants[srv.name]
@@ -414,10 +400,7 @@ class PlantHost:
             + ", ".join(f"{srv.name} = participant {srv.index}" for srv in self._served)
         )
 
-    def _fetch_config(self, deadline: float) -> dict[str, dict[str, Any]]:
-        import zenoh
-
-        s = self._session
+    def _fetch_config(self, joiner: Joiner, deadline: float) -> dict[str, dict[str, Any]]:
         join = self.signer.json(
             Kind.PLANT_JOIN,
             0,
@@ -433,62 +416,26 @@ class PlantHost:
             },
         )
         verifier = Verifier(self._secret, self.keys.run_id, role="plant host")
-        q = self._q
 
-        def on_reply(reply: zenoh.Reply) -> None:
-            if reply.ok is not None:
-                q.put((_EV_REPLY, 0, b"O" + reply.ok.payload.to_bytes()))
-            else:
-                err = reply.err
-                q.put((_EV_REPLY, 0, b"E" + (err.payload.to_bytes() if err else b"error")))
+        def accept(body: bytes) -> tuple[dict[str, dict[str, Any]] | None, str | None]:
+            check_version(body, peer="orchestrator", me="plant host")
+            msg = verifier.verify(body, kinds=Kind.PLANT_CONFIG, sender=0, subject=0)
+            if msg is None or msg.obj is None:
+                return None, f"configuration reply rejected ({verifier.last_reason})"
+            got = msg.obj.get("plants")
+            if not isinstance(got, dict) or any(srv.name not in got for srv in self._served):
+                raise ProtocolError(f"{self.name}: unusable configuration: {msg.obj!r}")
+            return got, None
 
-        def on_done() -> None:
-            q.put((_EV_REPLY_DONE, 0, b""))
-
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise PeerError(
-                    f"{self.name}: no answer from {self.keys.plant_config} within "
-                    f"{self.join_timeout:g} s (does the run place plants on plant hosts?)"
-                )
-            s.get(
-                self.keys.plant_config,
-                zenoh.handlers.Callback(on_reply, on_done, indirect=False),
-                payload=join,
-                timeout=min(remaining, 5.0),
-            )
-            errors: list[str] = []
-            plants: dict[str, dict[str, Any]] | None = None
-            while True:
-                ev = self._get(deadline + 1.0)
-                if ev is None:
-                    break
-                tag, val, data = ev
-                if tag == _EV_SIGNAL:
-                    raise _Interrupted(val)
-                if tag == _EV_REPLY_DONE:
-                    break
-                if tag != _EV_REPLY:
-                    continue
-                if data[:1] == b"E":
-                    errors.append(data[1:].decode("utf-8", "replace"))
-                    continue
-                body = data[1:]
-                check_version(body, peer="orchestrator", me="plant host")
-                msg = verifier.verify(body, kinds=Kind.PLANT_CONFIG, sender=0, subject=0)
-                if msg is None or msg.obj is None:
-                    errors.append(f"configuration reply rejected ({verifier.last_reason})")
-                    continue
-                got = msg.obj.get("plants")
-                if not isinstance(got, dict) or any(srv.name not in got for srv in self._served):
-                    raise ProtocolError(f"{self.name}: unusable configuration: {msg.obj!r}")
-                plants = got
-            if plants is not None:
-                return plants
-            if errors:
-                raise PeerError(f"{self.name}: the orchestrator refused it: {errors[0]}")
-            time.sleep(0.05)  # no queryable answered yet
+        return joiner.query(
+            self.keys.plant_config,
+            join,
+            deadline,
+            accept,
+            no_answer=f"{self.name}: no answer from {self.keys.plant_config} within "
+            f"{self.join_timeout:g} s (does the run place plants on plant hosts?)",
+            refused=f"{self.name}: the orchestrator refused it",
+        )
 
     # -- serving -----------------------------------------------------------------------------
     def _loop(self) -> int:
@@ -504,7 +451,7 @@ class PlantHost:
                         self.exit_reason = "every FMU terminated by the orchestrator"
                         self._log(f"bipform {self.name}: {self.exit_reason}")
                         return EXIT_ERROR if self.failures else EXIT_OK
-            elif tag == _EV_CTL:
+            elif tag == EV_CTL:
                 msg = self.verifier.verify(data, kinds=Kind.CONTROL, sender=0, subject=0)
                 cmd = msg.obj.get("cmd") if msg is not None and msg.obj is not None else None
                 if cmd in ("stop", "abort"):
@@ -513,14 +460,14 @@ class PlantHost:
                     self.exit_reason += "orchestrator" + (f": {reason}" if reason else "")
                     self._log(f"bipform {self.name}: {self.exit_reason}")
                     return EXIT_ERROR if cmd == "abort" or self.failures else EXIT_OK
-            elif tag == _EV_ALIVE and val == 0:
+            elif tag == EV_ALIVE and val == 0:
                 self.exit_reason = (
                     f"orchestrator of run {self.keys.run_id} left (liveliness token lost)"
                 )
                 self._log(f"error: bipform {self.name}: {self.exit_reason}")
                 return EXIT_ERROR
-            elif tag == _EV_SIGNAL:
-                raise _Interrupted(val)
+            elif tag == EV_SIGNAL:
+                raise Interrupted(val)
 
     def _on_call(self, srv: _Served, data: bytes) -> None:
         nxt = srv.last_n + 1  # calls are sequential: only the next number is accepted
@@ -634,12 +581,6 @@ class PlantHost:
         srv.pub.put(self.signer.json(Kind.PLANT_INFO, srv.index, srv.index, n, obj))
 
 
-class _Interrupted(Exception):
-    def __init__(self, signum: int) -> None:
-        super().__init__(f"signal {signum}")
-        self.signum = signum
-
-
 # ------------------------------------------------------------------------------ command line
 def build_parser(prog: str = "bipform plant-host") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -712,10 +653,7 @@ def plant_host_main(argv: Sequence[str] | None = None, *, prog: str = "bipform p
             )
         if args.join_timeout <= 0:
             raise ValueError("--join-timeout: expected a positive number of seconds")
-        if not args.connect and args.config is None and not args.multicast:
-            raise ValueError(
-                "--connect ENDPOINT is required (or -c CONFIG, or --multicast-scouting)"
-            )
+        require_endpoint(args)
         secret = load_secret(args.key_file)
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
@@ -724,19 +662,8 @@ def plant_host_main(argv: Sequence[str] | None = None, *, prog: str = "bipform p
         print(f"error: {exc}", file=sys.stderr)
         return 1
 
-    from ...agents.peer.runtime import default_listen, make_zenoh_config
-
     try:
-        listen = args.listen
-        if listen is None and args.config is None and (args.mode or "peer") == "peer":
-            listen = default_listen(args.connect)
-        conf = make_zenoh_config(
-            mode=args.mode,
-            connect=args.connect,
-            listen=listen,
-            config_file=args.config,
-            multicast_scouting=args.multicast,
-        )
+        conf = zenoh_config_from_args(args)
         host = PlantHost(
             args.run,
             list(zip(args.participant, args.fmu)),

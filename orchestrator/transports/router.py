@@ -29,7 +29,8 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from ...agents.peer.cli_common import add_zenoh_config_args
+from ...agents.peer.cli_common import add_session_args
+from ...agents.peer.keys import ANY_RUN, EVERY_RUN
 from ...errors import BipformError
 
 __all__ = ["Router", "acl_agents", "router_main", "build_parser"]
@@ -69,30 +70,31 @@ def acl_agents(agents: Sequence[int]) -> dict[str, Any]:
         }
 
     ing = ["ingress"]
+    k = ANY_RUN  # key expressions of every run: agents/peer/keys.py
     rules = [
-        rule("orchestrator", _ALL_MESSAGES, ["bipform/**"], ["ingress", "egress"]),
-        rule("to-every-subject", _ALL_MESSAGES, ["bipform/**"], ["egress"]),
+        rule("orchestrator", _ALL_MESSAGES, [EVERY_RUN], ["ingress", "egress"]),
+        rule("to-every-subject", _ALL_MESSAGES, [EVERY_RUN], ["egress"]),
         rule(
             "agent-subscriptions",
             ["declare_subscriber"],
-            ["bipform/*/agent/*/eta", "bipform/*/control"],
+            [k.all_eta, k.control],
             ing,
         ),
         rule(
             "watch-orchestrator",
             ["declare_liveliness_subscriber", "liveliness_query"],
-            ["bipform/*/alive/orchestrator"],
+            [k.alive_orchestrator],
             ing,
         ),
-        rule("plant-host-put", ["put"], ["bipform/*/fmu/*/reply"], ing),
+        rule("plant-host-put", ["put"], [k.all_fmu_replies], ing),
         rule(
             "plant-host-subscriptions",
             ["declare_subscriber"],
-            ["bipform/*/fmu/*/call", "bipform/*/control"],
+            [k.all_fmu_calls, k.control],
             ing,
         ),
-        rule("plant-host-join", ["query"], ["bipform/*/config/plants"], ing),
-        rule("plant-host-token", ["liveliness_token"], ["bipform/*/alive/fmu/*"], ing),
+        rule("plant-host-join", ["query"], [k.plant_config], ing),
+        rule("plant-host-token", ["liveliness_token"], [k.all_alive_fmus], ing),
     ]
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -123,17 +125,13 @@ def acl_agents(agents: Sequence[int]) -> dict[str, Any]:
             rule(
                 f"agent-{i}-own",
                 ["put"],
-                [f"bipform/*/agent/{i}/eta", f"bipform/*/agent/{i}/u"],
+                [k.eta(i), k.u(i)],
                 ing,
             )
         )
-        rules.append(rule(f"agent-{i}-join", ["query"], [f"bipform/*/config/agent/{i}"], ing))
-        rules.append(
-            rule(f"agent-{i}-token", ["liveliness_token"], [f"bipform/*/alive/agent/{i}"], ing)
-        )
-        rules.append(
-            rule(f"agent-{i}-meas", ["declare_subscriber"], [f"bipform/*/plant/{i}/meas"], ing)
-        )
+        rules.append(rule(f"agent-{i}-join", ["query"], [k.config(i)], ing))
+        rules.append(rule(f"agent-{i}-token", ["liveliness_token"], [k.alive_agent(i)], ing))
+        rules.append(rule(f"agent-{i}-meas", ["declare_subscriber"], [k.meas(i)], ing))
         policies.append(
             {
                 "rules": [
@@ -160,7 +158,7 @@ def acl_agents(agents: Sequence[int]) -> dict[str, Any]:
 class Router:
     """A running Zenoh router session (context manager).
 
-    Parameters (keyword only) as :func:`bipform.agents.peer.runtime.make_zenoh_config`; the mode is
+    Parameters (keyword only) as :func:`bipform.agents.peer.session.make_zenoh_config`; the mode is
     always ``router``.
     """
 
@@ -174,7 +172,7 @@ class Router:
     ) -> None:
         import zenoh
 
-        from ...agents.peer.runtime import make_zenoh_config
+        from ...agents.peer.session import make_zenoh_config
 
         conf = make_zenoh_config(
             mode="router",
@@ -242,24 +240,13 @@ def build_parser(prog: str = "bipform router") -> argparse.ArgumentParser:
         "peers cannot reach each other: the orchestrator, agents and plant hosts connect to "
         "it with --mode client -e ENDPOINT.",
     )
-    p.add_argument(
-        "--listen",
-        "-l",
-        action="append",
-        default=None,
-        metavar="ENDPOINT",
-        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 or tls/0.0.0.0:7447 (repeatable; "
-        "default: the config file's, else tcp/[::]:7447)",
+    add_session_args(
+        p,
+        modes=(),  # always a router
+        connect_help="another router to connect to (repeatable)",
+        listen_help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 or tls/0.0.0.0:7447 "
+        "(repeatable; default: the config file's, else tcp/[::]:7447)",
     )
-    p.add_argument(
-        "--connect",
-        "-e",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="another router to connect to (repeatable)",
-    )
-    add_zenoh_config_args(p)
     p.add_argument("--quiet", "-q", action="store_true", help="no ready / stopped lines")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p

@@ -32,7 +32,7 @@ LOGS = {
 
 def main(argv: list[str] | None = None) -> int:
     from bipform.orchestrator.cli import run_to_log
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
 
     os.chdir(ROOT)  # the logs record the spec path relative to the repository root
     fmu_dir = Path(tempfile.mkdtemp(prefix="bipform-testdata-"))

@@ -9,7 +9,7 @@
 
 The run is what ``bipform run`` does, for real: the scenario's plants are FMUs stepped by
 the lock-step master (:func:`bipform.orchestrator.master.run`), every controller is its own
-Zenoh peer process (:class:`~bipform.orchestrator.transports.zenoh_transport.ZenohTransport`, one agent
+Zenoh peer process (:class:`~bipform.orchestrator.transports.zenoh.ZenohTransport`, one agent
 per process, 127.0.0.1, multicast scouting off), and every step goes to an MCAP log
 (:class:`~bipform.orchestrator.log.mcaplog.McapLogger`, ``threaded=False``). An injector observer,
 after the logger, acts when step k is complete:
@@ -388,7 +388,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from bipform.orchestrator.log.mcaplog import McapLogger
     from bipform.orchestrator.master import new_run_id, run
     from bipform.orchestrator.spec import link_policy_of
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
 
     sc = load_resolved(args.spec, quiet=True)
     dsg = design(sc, sc.run.law)

@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 import zenoh
 from bipform.agents.peer.keys import RunKeys
-from bipform.agents.peer.runtime import make_zenoh_config
+from bipform.agents.peer.session import make_zenoh_config
 from bipform.agents.peer.wire import HEADER_SIZE, MAGIC, TAG_SIZE, Kind, Signer, run_tag
 
 WRONG_SECRET = b"a guessed secret, not the run's one"
