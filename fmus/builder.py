@@ -62,6 +62,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from ..errors import BipformError
+
 __all__ = [
     "FmuBuildError",
     "PlantLayout",
@@ -107,7 +109,7 @@ _compile_lock = threading.Lock()
 _compilations = 0
 
 
-class FmuBuildError(RuntimeError):
+class FmuBuildError(BipformError, RuntimeError):
     """Building an FMU failed: no usable C compiler, or the compiler reported an error.
 
     The message contains the compiler command and its stderr.

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ..agents.peer.cli_common import add_session_args
+from ..errors import BipformError, UsageError
 
 __all__ = ["main"]
 
@@ -36,8 +37,21 @@ across hosts (see docs_across_hosts.md):
 """
 
 
-class UsageError(Exception):
-    pass
+#: exit status by error type, first match wins (bipform/errors.py has the tree); anything
+#: else is an internal error: exit 1 with its type named, a traceback with --debug
+EXIT_CODES: tuple[tuple[type[BaseException], int], ...] = (
+    (UsageError, 2),
+    (BipformError, 1),
+    (OSError, 1),
+)
+
+
+def exit_code(exc: BaseException) -> int | None:
+    """The exit status of ``exc`` by its type (None: not an error bipform raises on purpose)."""
+    for kind, code in EXIT_CODES:
+        if isinstance(exc, kind):
+            return code
+    return None
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -271,13 +285,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("fmus inspect", "bipform.orchestrator.plants.thirdparty:inspect_main"),
     ):
         words = name.split()
-        args0 = argv[1:] if argv[:1] == ["--debug"] else argv
+        debug = argv[:1] == ["--debug"]
+        args0 = argv[1:] if debug else argv
         if args0[: len(words)] == words:
             mod, fn = target.split(":")
             import importlib
 
+            rest = args0[len(words) :]
+            if debug and "--debug" not in rest:
+                rest = [*rest, "--debug"]  # every delegated parser takes --debug
             try:
-                return int(getattr(importlib.import_module(mod), fn)(args0[len(words) :]))
+                return int(getattr(importlib.import_module(mod), fn)(rest))
             except BrokenPipeError:  # output piped into head & co.
                 return 0
     try:
@@ -289,20 +307,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(_dispatch(args))
-    except UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 1
     except Exception as exc:
-        from ..errors import BipformError
-
-        if args.debug:
+        code = exit_code(exc)
+        if args.debug and code != 2:
             raise
-        if isinstance(exc, (BipformError, ValueError, OSError)):
+        if code is not None:
             print(f"error: {exc}", file=sys.stderr)
-            return 1
+            return code
         print(
             f"error: unexpected {type(exc).__name__}: {exc} (run with --debug for a traceback)",
             file=sys.stderr,

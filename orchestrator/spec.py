@@ -33,6 +33,7 @@ from ..agents.control.model import (
     Scenario,
     frozen_array,
 )
+from ..errors import BipformError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -100,7 +101,7 @@ _FMU = {
 }
 
 
-class SpecError(ValueError):
+class SpecError(BipformError, ValueError):
     """A scenario file is invalid; the message names the file and the field path."""
 
     def __init__(self, source: str, path: str, message: str) -> None:

@@ -24,6 +24,7 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.signal import place_poles
 
+from ...errors import BipformError
 from .graph import SignedGraph, analyse
 from .model import Follower, GainSetting, Law, Leader, Scenario
 
@@ -45,7 +46,7 @@ SCHUR_MARGIN = 1.0 - 1e-9
 RANK_TOL = 1e-9
 
 
-class DesignError(ValueError):
+class DesignError(BipformError, ValueError):
     """A design step is impossible (an assumption fails or a solver has no solution)."""
 
 
@@ -316,6 +317,26 @@ def _schur_check(name: str, agent: int | None, M: np.ndarray, detail: str = "") 
     return Check(name, agent, rho, 1.0, rho < SCHUR_MARGIN, detail)
 
 
+def _check_given(idx: int, f: Follower, h: int) -> None:
+    """DesignError naming the field unless every gain given for follower ``idx`` has its
+    shape: K1 m x n, K2 m x h, K3 m x p (law 16), Gamma n x p (law 50)."""
+    for name, want in (
+        ("K1", (f.m, f.n)),
+        ("K2", (f.m, h)),
+        ("K3", (f.m, f.p)),
+        ("Gamma", (f.n, f.p)),
+    ):
+        given = getattr(f, name, None)
+        if given is None:
+            continue
+        shape = np.shape(given)
+        if shape != want:
+            got = "x".join(str(d) for d in shape) or "a scalar"
+            raise DesignError(
+                f"followers[{idx}].{name} ({f.name}): expected {want[0]}x{want[1]}, got {got}"
+            )
+
+
 def _gain_k1(f: Follower, setting: GainSetting) -> np.ndarray:
     if f.K1 is not None:
         return np.asarray(f.K1, dtype=float)
@@ -408,6 +429,7 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
                 f"followers[{idx}] ({f.name}): the linear model of {f.fmu.path if f.fmu else '?'} "
                 "is not identified yet (identify it first: bipform.orchestrator.plants.thirdparty)"
             )
+        _check_given(idx, f, leader.h)
         assumption = _assumption_checks(i, f, S_v, law)
         for c in assumption:
             if not c.passed:
@@ -491,14 +513,6 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
             "observer error matrix (33) not formed (N h > 800): its spectrum is the union of "
             "eig(S_r - phi F H) over phi, which is checked"
         )
-    for a, f in zip(agents, scenario.followers):
-        for name, M in (("K1", a.K1), ("K2", a.K2), ("K3", a.K3)):
-            want = {"K1": (f.m, f.n), "K2": (f.m, leader.h), "K3": (f.m, f.p)}[name]
-            if M.shape != want:
-                raise DesignError(
-                    f"followers[{a.i - 1}].{name}: expected {want[0]}x{want[1]}, "
-                    f"got {M.shape[0]}x{M.shape[1]}"
-                )
     for arr_owner in agents:
         for arr in (
             arr_owner.K1,

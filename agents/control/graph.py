@@ -13,12 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...errors import BipformError
 from .model import Link
 
 __all__ = ["GraphError", "SignedGraph", "analyse", "links_from_laplacian"]
 
 
-class GraphError(ValueError):
+class GraphError(BipformError, ValueError):
     """The signed digraph violates structural balance or the spanning-tree assumption."""
 
 

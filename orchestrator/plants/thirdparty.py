@@ -1001,6 +1001,7 @@ def inspect_main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--no-load", action="store_true", help="do not try to load this platform's binary"
     )
+    ap.add_argument("--debug", action="store_true", help="show tracebacks")
     try:
         args = ap.parse_args(list(argv) if argv is not None else None)
     except SystemExit as exc:
@@ -1008,6 +1009,10 @@ def inspect_main(argv: Sequence[str] | None = None) -> int:
     try:
         ins = inspect_fmu(args.fmu, load=not args.no_load)
     except BipformError as exc:
+        if args.debug:
+            import traceback
+
+            traceback.print_exc()
         print(f"error: {exc}", file=sys.stderr)
         return 1
     if args.json:
