@@ -8,12 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bipform import errors
 from bipform.agents.control.design import DesignError, design
 from bipform.agents.control.graph import GraphError
 from bipform.fmus.builder import FmuBuildError
 from bipform.orchestrator.cli import EXIT_CODES, exit_code, main
 from bipform.orchestrator.spec import SpecError, load_scenario
+
+from bipform import errors
 
 SPECS = Path(__file__).resolve().parents[1] / "specs"
 
@@ -71,7 +72,11 @@ def test_debug_reaches_delegated_subcommands(sub, tmp_path, capsys):
 def test_given_gains_of_the_wrong_shape_are_named_before_use():
     sc = load_scenario(SPECS / "paper_example.toml")
     f = sc.followers[2]
-    for name, bad in [("K1", np.zeros((f.m, f.n + 1))), ("K2", np.zeros(3)), ("K3", np.zeros((5, 5)))]:
+    for name, bad in [
+        ("K1", np.zeros((f.m, f.n + 1))),
+        ("K2", np.zeros(3)),
+        ("K3", np.zeros((5, 5))),
+    ]:
         followers = list(sc.followers)
         followers[2] = dataclasses.replace(f, **{name: bad})
         with pytest.raises(DesignError, match=rf"followers\[2\]\.{name} \({f.name}\): expected"):
