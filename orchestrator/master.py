@@ -39,7 +39,7 @@ from ..agents.control.model import Law, Scenario
 from ..errors import BipformError
 from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord
 from .plants.fmu import FmuPlant, Plant, PlantBatch, fmu_variables
-from .transport import AgentReply, ControllerTransport, LocalTransport, RunSetup
+from .transport import AgentReply, ControllerTransport, RunSetup
 
 __all__ = ["CertificateError", "Participants", "build_plants", "run", "new_run_id", "versions"]
 
@@ -193,7 +193,7 @@ def run(
     *,
     law: Law | None = None,
     steps: int | None = None,
-    transport: ControllerTransport | None = None,
+    transport: ControllerTransport,
     observers: Sequence[Observer] = (),
     participants: Participants | None = None,
     fmu_dir: str | Path | None = None,
@@ -211,7 +211,8 @@ def run(
     observers have been finished with it). Set-up errors (spec, certificate, FMU build)
     raise before any observer starts. ``plant_factory`` is handed to :func:`build_plants`.
     A transport with a ``prepare(setup)`` method gets it called before the plants' setup
-    (the Zenoh transport opens its session there, which remote plants use).
+    (the Zenoh transport opens its session there, which remote plants use). ``transport``
+    is explicit: the in-memory :class:`LocalTransport` is for tests, never a default.
     """
     law = law or scenario.run.law
     K = scenario.run.steps if steps is None else int(steps)
@@ -231,7 +232,8 @@ def run(
             + (f" (+{len(bad) - 6} more)" if len(bad) > 6 else "")
             + " -- use --force to run anyway"
         )
-    transport = transport or LocalTransport()
+    if transport is None:
+        raise TypeError("run(): transport is required (LocalTransport() for the in-memory one)")
     run_id = run_id or new_run_id(scenario.name)
     secret = secret if secret is not None else os.urandom(32)
     if participants is None:

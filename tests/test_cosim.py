@@ -70,7 +70,15 @@ def assert_matches_reference(sc, law, records, steps, rtol=1e-9):
 @pytest.mark.parametrize("fmi", [2, 3])
 def test_paper_example_cosim_equals_reference(paper, law, fmi, tmp_path):
     rec = Recorder()
-    res = run(paper, law=law, steps=120, observers=[rec], fmu_dir=tmp_path, fmi_version=fmi)
+    res = run(
+        paper,
+        law=law,
+        steps=120,
+        observers=[rec],
+        fmu_dir=tmp_path,
+        fmi_version=fmi,
+        transport=LocalTransport(),
+    )
     assert res.status == "ok", res.error
     assert res.completed == 120 and len(rec.records) == 120
     assert_matches_reference(paper, law, rec.records, 120)
@@ -82,7 +90,7 @@ def test_generated_24_agents_with_cycles_and_feedthrough(law, tmp_path):
     sc = generate_scenario(24, seed=3, feedthrough=3, law=law)
     assert any(np.any(f.D != 0) for f in sc.followers)
     rec = Recorder()
-    res = run(sc, steps=150, observers=[rec], fmu_dir=tmp_path)
+    res = run(sc, steps=150, observers=[rec], fmu_dir=tmp_path, transport=LocalTransport())
     assert res.status == "ok", res.error
     assert_matches_reference(sc, law, rec.records, 150)
     # the feedthrough agents' logged y(k) includes D u(k): y = C x + D u exactly
@@ -122,7 +130,7 @@ def test_fmu_error_at_step_40_names_participant_and_step(paper, tmp_path):
     )
     parts.followers[2] = bad
     rec = Recorder()
-    res = run(paper, steps=100, observers=[rec], participants=parts)
+    res = run(paper, steps=100, observers=[rec], participants=parts, transport=LocalTransport())
     assert res.status == "error"
     assert res.completed == 40 and len(rec.records) == 40
     assert "vehicle3" in res.error and "step 40" in res.error and "doStep" in res.error
@@ -136,9 +144,11 @@ def test_failing_certificate_refuses_to_start_unless_forced(specs_dir, tmp_path)
     sc = load_scenario(specs_dir / "paper_printed_gains_literal.toml")
     rec = Recorder()
     with pytest.raises(CertificateError, match=r"agent 2: rho\(A \+ B K1\) = 1.58"):
-        run(sc, steps=10, observers=[rec], fmu_dir=tmp_path)
+        run(sc, steps=10, observers=[rec], fmu_dir=tmp_path, transport=LocalTransport())
     assert not rec.started
-    res = run(sc, steps=30, observers=[rec], fmu_dir=tmp_path, force=True)
+    res = run(
+        sc, steps=30, observers=[rec], fmu_dir=tmp_path, force=True, transport=LocalTransport()
+    )
     assert res.status == "ok" and rec.info.forced
     assert not res.converged
 
@@ -170,7 +180,13 @@ def test_fmu_error_at_step_40_leaves_a_readable_log_of_steps_0_to_39(paper, tmp_
         has_feedthrough=False,
     )
     path = tmp_path / "fail.mcap"
-    res = run(paper, steps=100, observers=[McapLogger(path)], participants=parts)
+    res = run(
+        paper,
+        steps=100,
+        observers=[McapLogger(path)],
+        participants=parts,
+        transport=LocalTransport(),
+    )
     assert res.status == "error" and "vehicle5" in res.error and "step 40" in res.error
     log = read_log(path)
     assert not log.truncated and log.complete_steps() == 40
@@ -231,7 +247,15 @@ def test_batched_run_equals_per_plant_run_bit_for_bit(paper, case, fmi, tmp_path
 
     def go():
         rec = Recorder()
-        res = run(sc, law=law, steps=100, observers=[rec], fmu_dir=tmp_path, fmi_version=fmi)
+        res = run(
+            sc,
+            law=law,
+            steps=100,
+            observers=[rec],
+            fmu_dir=tmp_path,
+            fmi_version=fmi,
+            transport=LocalTransport(),
+        )
         assert res.status == "ok", res.error
         return res, rec
 
@@ -277,6 +301,7 @@ def test_fmu_failing_doStep_in_the_batch_raises_the_per_plant_error(
             steps=100,
             observers=[keep, rewind, rec, McapLogger(log)],
             participants=parts,
+            transport=LocalTransport(),
         )
         return res, rec, read_log(log)
 
@@ -302,6 +327,7 @@ def test_fmu_failing_set_inputs_in_the_batch_names_the_step(paper, tmp_path, mon
             steps=100,
             observers=[AtStep(39, lambda: p._slave.terminate()), rec],
             participants=parts,
+            transport=LocalTransport(),
         )
         return res, rec
 
@@ -325,13 +351,15 @@ def test_without_a_compiler_the_plants_are_stepped_one_by_one(paper, tmp_path, m
     native, fallback = Recorder(), Recorder()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no warning while the stepper can be built
-        res = run(paper, steps=80, observers=[native], fmu_dir=tmp_path)
+        res = run(paper, steps=80, observers=[native], fmu_dir=tmp_path, transport=LocalTransport())
     assert res.status == "ok", res.error
     parts = build_plants(paper, tmp_path)  # the FMUs are built while there is a compiler
     monkeypatch.setenv("CC", "/nonexistent/bin/cc")
     monkeypatch.setenv("BIPFORM_FMU_CACHE", str(tmp_path / "empty-cache"))
     with pytest.warns(RuntimeWarning, match="no batched stepper.*not found.*one by one"):
-        res = run(paper, steps=80, observers=[fallback], participants=parts)
+        res = run(
+            paper, steps=80, observers=[fallback], participants=parts, transport=LocalTransport()
+        )
     assert res.status == "ok", res.error
     assert_same_records(native.records, fallback.records)
     plants = [parts.leader, *parts.followers]
@@ -386,7 +414,7 @@ def test_mixed_batch_with_a_plant_without_fmu(law, tmp_path, monkeypatch):
         numpy_plants.append(NumpyPlant(sc.followers[odd]))
         parts.followers[odd] = numpy_plants[-1]
         rec = Recorder()
-        res = run(sc, steps=60, observers=[rec], participants=parts)
+        res = run(sc, steps=60, observers=[rec], participants=parts, transport=LocalTransport())
         assert res.status == "ok", res.error
         return rec
 
@@ -475,7 +503,9 @@ def test_an_observer_failing_inside_the_exchange_ends_the_run_with_its_error(pap
         def finish(self, result):
             pass
 
-    res = run(paper, steps=30, observers=[rec, Broken()], fmu_dir=tmp_path)
+    res = run(
+        paper, steps=30, observers=[rec, Broken()], fmu_dir=tmp_path, transport=LocalTransport()
+    )
     assert res.status == "error" and "disk full at step 7" in res.error
     assert [r.k for r in rec.records] == list(range(8))  # the recorder came first
     assert rec.result is res

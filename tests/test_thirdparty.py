@@ -30,6 +30,7 @@ from bipform.agents.control.identify import (
     simulate_lti,
 )
 from bipform.agents.control.model import FmuRef, Follower, frozen_array
+from bipform.orchestrator.transport import LocalTransport
 from scipy.linalg import expm
 
 from bipform.errors import BipformError, ParticipantError
@@ -420,7 +421,7 @@ def test_dostep_failure_names_fmu_step_and_log(tp):
     assert "doStep failed at step 5" in msg and "integrator diverged at t = 0.50 s" in msg
     assert exc.value.step == 5 and exc.value.participant == "odd"
     # during the run (the given model is not re-checked here)
-    res = run(sc, fmu_dir=tp["root"] / "fmus_odd")
+    res = run(sc, fmu_dir=tp["root"] / "fmus_odd", transport=LocalTransport())
     assert res.status == "error" and res.completed == 5
     assert "odd: doStep failed at step 5" in res.error
     assert "integrator diverged at t = 0.50 s" in res.error
@@ -558,7 +559,14 @@ def test_mixed_formation_with_third_party_plants(tp):
     obs = [_Errors()]
     log = tp["root"] / "thirdparty_formation.mcap"
     obs.append(McapLogger(log))
-    res = run(rs, law="output", observers=obs, fmu_dir=tp["root"] / "fmus", design=dsg)
+    res = run(
+        rs,
+        law="output",
+        observers=obs,
+        fmu_dir=tp["root"] / "fmus",
+        design=dsg,
+        transport=LocalTransport(),
+    )
     assert res.status == "ok", res.error
     E = np.array(obs[0].e)
     assert E.shape == (rs.run.steps, 6)
