@@ -423,7 +423,8 @@ def _generate(args: argparse.Namespace) -> int:
         law=args.law,
         steps=args.steps,
     )
-    text = "# " + sc.description + "\n" + scenario_to_toml(sc)
+    comment = "".join(f"# {line}\n" for line in sc.description.splitlines() or [""])
+    text = comment + scenario_to_toml(sc)
     if args.out:
         Path(args.out).write_text(text, encoding="utf-8")
         print(f"wrote {args.out}: {sc.N} followers, {len(sc.links)} links", file=sys.stderr)

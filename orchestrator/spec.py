@@ -742,85 +742,118 @@ def scenario_text(sc: Scenario) -> str:
     return sc.text or scenario_to_toml(sc)
 
 
-def _toml_value(v: Any) -> str:
+def _plain(v: Any) -> Any:
+    """``v`` as TOML values: arrays to (nested) lists of floats, numpy scalars to Python."""
     if isinstance(v, np.ndarray):
-        v = v.tolist()
-    if isinstance(v, bool):
-        return "true" if v else "false"
+        return v.astype(float).tolist()
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
     if isinstance(v, (int, np.integer)):
-        return str(int(v))
+        return int(v)
     if isinstance(v, (float, np.floating)):
-        return repr(float(v))
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(type(v))
+        return float(v)
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return v
 
 
-def scenario_to_toml(sc: Scenario) -> str:
-    """Write a scenario as a spec file (the generator uses this); floats keep all digits."""
-    out = [f"format = {FORMAT_VERSION}", f"name = {_toml_value(sc.name)}"]
+def _gain_table(g: GainSetting) -> dict[str, Any]:
+    t: dict[str, Any] = {"method": g.method}
+    if g.Q is not None:
+        t["Q"] = _plain(g.Q)
+    if g.R is not None:
+        t["R"] = _plain(g.R)
+    if g.poles is not None:
+        t["poles"] = [[float(z.real), float(z.imag)] for z in g.poles]
+    return t
+
+
+def _fmu_table(r: FmuRef) -> dict[str, Any]:
+    t: dict[str, Any] = {
+        "path": r.path,
+        "inputs": list(r.inputs),
+        "outputs": list(r.outputs),
+        "model": r.model,
+    }
+    if r.states:
+        t["states"] = list(r.states)
+    if r.parameters:
+        t["parameters"] = {k: float(v) for k, v in r.parameters}
+    if r.order is not None:
+        t["order"] = int(r.order)
+    if r.u_op is not None:
+        t["u_op"] = [float(v) for v in r.u_op]
+    t["max_fit_error"] = float(r.max_fit_error)
+    t["identify_steps"] = int(r.identify_steps)
+    return t
+
+
+def scenario_to_toml(
+    sc: Scenario,
+    *,
+    placement: Placement | None = None,
+    link_policy: LinkPolicy | None = None,
+) -> str:
+    """Write a scenario as a spec file (the generator uses this); floats keep all digits.
+
+    Written by tomli-w, so any name, description or parameter name is quoted as TOML needs.
+    ``placement`` (``[[hosts]]``) and ``link_policy`` (written as one ``[[graph.link_policy]]``
+    per link) default to what the scenario's own text says (:func:`placement_of`,
+    :func:`link_policy_of`); ``loads_scenario`` of the result gives the same scenario, hosts
+    and link policies."""
+    import tomli_w
+
+    placement = placement_of(sc) if placement is None else placement
+    link_policy = link_policy_of(sc) if link_policy is None else link_policy
+    doc: dict[str, Any] = {"format": FORMAT_VERSION, "name": sc.name}
     if sc.description:
-        out.append(f"description = {_toml_value(sc.description)}")
-    out += [
-        "",
-        "[run]",
-        f"steps = {sc.run.steps}",
-        f"Ts = {sc.run.Ts!r}",
-        f"law = {_toml_value(sc.run.law)}",
-    ]
-    out += [
-        "",
-        "[leader]",
-        f"S = {_toml_value(sc.leader.S)}",
-        f"C = {_toml_value(sc.leader.C)}",
-        f"r0 = {_toml_value(sc.leader.r0)}",
-    ]
-    out += ["", "[graph]", "links = ["]
-    out += [f"  [{ln.src}, {ln.dst}, {float(ln.weight)!r}]," for ln in sc.links]
-    out += ["]"]
+        doc["description"] = sc.description
+    doc["run"] = {"steps": int(sc.run.steps), "Ts": float(sc.run.Ts), "law": sc.run.law}
+    doc["leader"] = {
+        "S": _plain(sc.leader.S),
+        "C": _plain(sc.leader.C),
+        "r0": _plain(sc.leader.r0),
+    }
+    graph: dict[str, Any] = {
+        "links": [[int(ln.src), int(ln.dst), float(ln.weight)] for ln in sc.links]
+    }
+    if link_policy:
+        graph["link_policy"] = [
+            {"from": int(j), "to": int(i), "on_timeout": pol, "timeout": float(t)}
+            for (j, i), (pol, t) in sorted(link_policy.items())
+        ]
+    doc["graph"] = graph
     d = sc.design
-    out += ["", "[design]"]
-    for key, g in (("K1", d.K1), ("Gamma", d.Gamma)):
-        parts = [f"method = {_toml_value(g.method)}"]
-        if g.Q is not None:
-            parts.append(f"Q = {_toml_value(g.Q)}")
-        if g.R is not None:
-            parts.append(f"R = {_toml_value(g.R)}")
-        if g.poles is not None:
-            parts.append("poles = " + _toml_value([[z.real, z.imag] for z in g.poles]))
-        out.append(f"{key} = {{ {', '.join(parts)} }}")
-    out.append(f"gamma = {d.gamma!r}")
-    out += ["", "[design.observer]", f"F_method = {_toml_value(d.observer.F_method)}"]
+    observer: dict[str, Any] = {"F_method": d.observer.F_method}
     for key in ("H", "F", "Q", "R"):
         v = getattr(d.observer, key)
         if v is not None:
-            out.append(f"{key} = {_toml_value(v)}")
+            observer[key] = _plain(v)
+    doc["design"] = {
+        "K1": _gain_table(d.K1),
+        "Gamma": _gain_table(d.Gamma),
+        "gamma": float(d.gamma),
+        "observer": observer,
+    }
+    followers = []
     for f in sc.followers:
-        out += ["", "[[followers]]", f"name = {_toml_value(f.name)}"]
+        ft: dict[str, Any] = {"name": f.name}
         identify = f.fmu is not None and f.fmu.model == "identify"
         for key in ("A", "B", "C", "D", "x0", "delta", "K1", "K2", "K3", "Gamma", "xhat0", "eta0"):
             v = getattr(f, key)
             if v is not None and not (identify and key in ("A", "B", "C", "D", "x0")):
-                out.append(f"{key} = {_toml_value(v)}")
+                ft[key] = _plain(v)
         for key in ("gamma", "mu"):
             v = getattr(f, key)
             if v is not None:
-                out.append(f"{key} = {_toml_value(v)}")
+                ft[key] = float(v)
         if f.fmu is not None:
-            r = f.fmu
-            parts = [
-                f"path = {_toml_value(r.path)}",
-                f"inputs = {_toml_value(list(r.inputs))}",
-                f"outputs = {_toml_value(list(r.outputs))}",
-                f"model = {_toml_value(r.model)}",
-            ]
-            if r.states:
-                parts.append(f"states = {_toml_value(list(r.states))}")
-            if r.parameters:
-                parts.append(
-                    "parameters = { " + ", ".join(f"{k} = {v!r}" for k, v in r.parameters) + " }"
-                )
-            out.append("fmu = { " + ", ".join(parts) + " }")
-    return "\n".join(out) + "\n"
+            ft["fmu"] = _fmu_table(f.fmu)
+        followers.append(ft)
+    doc["followers"] = followers
+    if placement.hosts:
+        doc["hosts"] = [
+            {"name": h.name, "agents": [int(i) for i in h.agents], "plants": list(h.plants)}
+            for h in placement.hosts
+        ]
+    return tomli_w.dumps(doc)
