@@ -8,7 +8,7 @@ PIP    := $(PY) -m pip -q --disable-pip-version-check
 BIP    := $(VENV)/bin/bipform
 PYTEST_ARGS ?=
 
-.PHONY: demo test lint bench clean venv
+.PHONY: demo test lint mypy mypy-tree bench clean venv
 
 $(VENV)/.stamp-base: pyproject.toml setup.py agents/peer/_wirefast.c orchestrator/log/_logfast.c
 	$(PYTHON) -m venv $(VENV)
@@ -27,10 +27,24 @@ demo: $(VENV)/.stamp-test
 test: $(VENV)/.stamp-test
 	$(PY) -m pytest $(PYTEST_ARGS)
 
+# mypy sees the package as it is installed: bipform.agents, bipform.orchestrator and
+# bipform.fmus live in the top-level folders (setuptools package-dir, which mypy does not
+# read), so a tree of symlinks in build/mypy puts them under bipform/ and mypy checks every
+# cross-package import with its real types (none is Any)
+MYPY_TREE := build/mypy
+
+mypy-tree:
+	rm -rf $(MYPY_TREE)/bipform && mkdir -p $(MYPY_TREE)/bipform
+	for f in bipform/*.py; do ln -s "$(CURDIR)/$$f" $(MYPY_TREE)/bipform/; done
+	for d in agents orchestrator fmus; do ln -s "$(CURDIR)/$$d" $(MYPY_TREE)/bipform/$$d; done
+
+mypy: $(VENV)/.stamp-test mypy-tree
+	cd $(MYPY_TREE) && $(CURDIR)/$(VENV)/bin/mypy --config-file $(CURDIR)/pyproject.toml -p bipform
+
 lint: $(VENV)/.stamp-test
 	$(VENV)/bin/ruff check bipform agents orchestrator fmus tests
 	$(VENV)/bin/ruff format --check bipform agents orchestrator fmus tests
-	$(VENV)/bin/mypy bipform agents orchestrator fmus
+	$(MAKE) --no-print-directory mypy
 
 bench: $(VENV)/.stamp-test
 	$(PY) bench/run.py

@@ -355,7 +355,7 @@ def load_resolved(spec: str, *, quiet: bool = False):
         sc = resolve_scenario(sc)
         if not quiet:
             for f in sc.followers:
-                if f.fit:
+                if f.fit and f.fmu is not None:
                     print(
                         f"{f.name}: {Path(f.fmu.path).name} model {f.fmu.model}, order {f.n}, "
                         f"fit error {f.fit.get('fit_error', float('nan')):.3g}",

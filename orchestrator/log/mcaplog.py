@@ -510,9 +510,9 @@ class McapLogger:
             i, s = parse_topic(topic)
             meta = {"signal": s}
             if i is not None:
-                f = sc.followers[i - 1]
-                size = {"x": f.n, "xhat": f.n, "u": f.m, "eta": sc.h}.get(s, f.p)
-                meta.update(agent=str(i), name=f.name, d=repr(float(d[i - 1])), size=str(size))
+                fo = sc.followers[i - 1]
+                size = {"x": fo.n, "xhat": fo.n, "u": fo.m, "eta": sc.h}.get(s, fo.p)
+                meta.update(agent=str(i), name=fo.name, d=repr(float(d[i - 1])), size=str(size))
             else:
                 size = sizes.get(s, 1)
                 meta.update(agent="leader" if s != "max_error" else "", size=str(size))

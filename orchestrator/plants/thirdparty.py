@@ -653,6 +653,7 @@ def _run_all(rig: _Rig, K: int, u_op: np.ndarray, a: np.ndarray, U_val: np.ndarr
     pulses = []
     for j in range(m):
         pair = []
+        assert rig.f.fmu is not None  # only FMU followers are identified
         for s in (1.0, -1.0):
             U = base_U.copy()
             U[0, j] += s * a[j]

@@ -208,6 +208,7 @@ class ZenohTransport:
         self._failed: str | None = None
         self._closed = False
         self._ctl_seq = 0
+        self._pub_ctl: Any = None  # the CONTROL publisher (injected when asked)
         self._meas_sizes: list[int] = []
         self.timeout = 10.0
         self.run_id = ""
@@ -431,8 +432,8 @@ class ZenohTransport:
                 keys.all_alive_agents, token_callback(q, _EV_ALIVE), history=True
             )
         )
-        pub_r = s.declare_publisher(keys.eta(0), congestion_control=block)
-        pub_meas = [
+        pub_r: Any = s.declare_publisher(keys.eta(0), congestion_control=block)
+        pub_meas: list[Any] = [
             s.declare_publisher(keys.meas(c.i), congestion_control=block) for c in self._configs
         ]
         self._pub_ctl = s.declare_publisher(keys.control, congestion_control=block)
