@@ -144,7 +144,7 @@ import math
 import os
 import struct
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from enum import IntEnum
 from typing import Any, NamedTuple
 
@@ -164,21 +164,26 @@ __all__ = [
     "Signer",
     "Verifier",
     "hkdf_sha256",
-    "run_key",
     "run_tag",
+    "FMU_BASE",
+    "channel_of",
+    "ENTRY_SIZE",
     "peek_version",
     "check_version",
     "secret_from_hex",
 ]
 
 MAGIC = b"BIPF"
-VERSION = 1
+VERSION = 2
 _HEADER = struct.Struct("<4sBBHIIQ8sI")
 HEADER_SIZE = _HEADER.size  # 36
 TAG_SIZE = 32
+ENTRY_SIZE = 4 + TAG_SIZE  # one MAC: receiver (u32) | HMAC-SHA256
 FLAG_REPEAT = 0x0001
 _KNOWN_FLAGS = FLAG_REPEAT
 MIN_SECRET = 16
+#: receiver ids >= FMU_BASE name plant hosts: FMU_BASE + p is the host serving participant p
+FMU_BASE = 0x8000_0000
 
 REASONS = (
     "malformed",
@@ -213,6 +218,7 @@ class Kind(IntEnum):
     PLANT_VALUES = 17
     PLANT_INFO = 18
     PLANT_ERROR = 19
+    BEAT = 20
 
 
 _FLOAT_KINDS = frozenset(
@@ -227,7 +233,7 @@ _FLOAT_KINDS = frozenset(
     }
 )
 _KINDS = {int(kd): kd for kd in Kind}
-_MIN_SIZE = HEADER_SIZE + TAG_SIZE
+_MIN_SIZE = HEADER_SIZE + ENTRY_SIZE
 _HEADER_UNPACK = _HEADER.unpack_from
 try:  # OpenSSL's one-shot HMAC without the hmac module's Python frame (what hmac.digest calls)
     from _hashlib import hmac_digest as _hmac_digest
@@ -238,6 +244,7 @@ _isfinite = np.isfinite
 _all = np.logical_and.reduce
 _K_PACK = struct.Struct("<Q").pack
 _K_UNPACK = struct.Struct("<Q").unpack_from
+_U32 = struct.Struct("<I")
 _LITTLE = sys.byteorder == "little"  # ndarray.tobytes() is then already "<f8"
 
 
@@ -251,19 +258,14 @@ def _native_wire() -> Any:
         from . import _wirefast  # type: ignore[attr-defined]
     except ImportError:
         return None
+    if getattr(_wirefast, "VERSION", 1) != VERSION:
+        return None  # an extension built for another layout: the Python path
     return _wirefast
 
 
 _NATIVE = _native_wire()
 #: whether float streams built now sign and check in C (see _native_wire)
 NATIVE = _NATIVE is not None
-
-
-def run_key(secret: bytes, run_id: str) -> bytes:
-    """The per-run MAC key ``HMAC-SHA256(secret, b"bipform/v1/" + run_id)``."""
-    if len(secret) < MIN_SECRET:
-        raise ValueError(f"secret: expected at least {MIN_SECRET} bytes, got {len(secret)}")
-    return hmac.digest(secret, b"bipform/v1/" + run_id.encode("ascii"), "sha256")
 
 
 def hkdf_sha256(secret: bytes, info: bytes, *, salt: bytes = b"bipform", length: int = 32) -> bytes:
@@ -329,12 +331,60 @@ class Message(NamedTuple):
     obj: dict[str, Any] | None = None
 
 
-class Signer:
-    """Builds signed messages of one run."""
+_JOIN_KINDS = frozenset(
+    {int(Kind.JOIN), int(Kind.CONFIG), int(Kind.PLANT_JOIN), int(Kind.PLANT_CONFIG)}
+)
+_PLANT_KINDS = frozenset(range(int(Kind.PLANT_INIT), int(Kind.PLANT_ERROR) + 1))
+_TO_ORCH = frozenset(
+    {int(Kind.U), int(Kind.READY), int(Kind.STATS), int(Kind.ERROR), int(Kind.BEAT)}
+)
 
-    def __init__(self, secret: bytes, run_id: str) -> None:
+
+def channel_of(kind: int, sender: int, subject: int, receiver: int) -> str:
+    """The channel (the label tail of its key, :mod:`bipform.agents.peer.keyring`) whose key
+    signs ``kind`` from ``sender`` about ``subject`` for ``receiver``: ``"link/<j>-><i>"``
+    (ETA), ``"orch/<i>"`` (between the orchestrator and agent i), ``"fmu/<p>"`` (plant
+    kinds; CONTROL to the host of p) or ``"join"`` (the process's join key)."""
+    if kind == 1:  # ETA
+        return f"link/{sender}->{receiver}"
+    if kind in _JOIN_KINDS:
+        return "join"
+    if kind in _PLANT_KINDS:
+        return f"fmu/{subject}"
+    if kind == 3:  # MEAS
+        return f"orch/{subject}"
+    if kind == 7:  # CONTROL
+        return f"orch/{receiver}" if receiver < FMU_BASE else f"fmu/{receiver - FMU_BASE}"
+    if kind in _TO_ORCH:
+        return f"orch/{sender}"
+    raise ValueError(f"kind {kind}: no channel")
+
+
+_channel = channel_of
+
+
+def _macs(
+    ring: Any, kind: int, sender: int, subject: int, to: Sequence[int]
+) -> list[tuple[bytes, bytes]]:
+    """``(receiver as u32, key)`` of every receiver of a message, ascending."""
+    out = []
+    for r in sorted(set(int(x) for x in to)):
+        key = ring.key(_channel(kind, sender, subject, r))
+        if key is None:
+            raise ProtocolError(
+                f"no key to sign {getattr(_KINDS.get(kind), 'name', kind)} of {sender} for receiver {r} "
+                f"(channel {_channel(kind, sender, subject, r)})"
+            )
+        out.append((_U32.pack(r), key))
+    return out
+
+
+class Signer:
+    """Builds signed messages of one run with the keys of ``ring`` (one MAC per receiver)."""
+
+    def __init__(self, ring: Any, run_id: str) -> None:
         self.run_id = run_id
-        self._key = run_key(secret, run_id)
+        self.ring = ring
         self._tag = run_tag(run_id)
 
     def encode(
@@ -347,15 +397,22 @@ class Signer:
         *,
         flags: int = 0,
         version: int = VERSION,
+        to: Sequence[int] | None = None,
     ) -> bytes:
-        """One message; ``payload`` is already serialised (see :meth:`floats`, :meth:`json`)."""
+        """One message; ``payload`` is already serialised (see :meth:`floats`, :meth:`json`);
+        ``to``: its receivers (default: the ring's receivers of the stream)."""
         body = (
             _HEADER.pack(
                 MAGIC, version, int(kind), flags, sender, subject, k, self._tag, len(payload)
             )
             + payload
         )
-        return body + hmac.digest(self._key, body, "sha256")
+        if to is None:
+            to = self.ring.receivers(int(kind), sender, subject)
+        return body + b"".join(
+            rb + _hmac_digest(key, body, "sha256")
+            for rb, key in _macs(self.ring, int(kind), sender, subject, to)
+        )
 
     def floats(
         self,
@@ -365,12 +422,13 @@ class Signer:
         k: int,
         *arrays: np.ndarray | None,
         flags: int = 0,
+        to: Sequence[int] | None = None,
     ) -> bytes:
         """A float64 message whose payload is the concatenation of ``arrays`` (None skipped)."""
         payload = b"".join(
             np.ascontiguousarray(a, dtype="<f8").tobytes() for a in arrays if a is not None
         )
-        return self.encode(kind, sender, subject, k, payload, flags=flags)
+        return self.encode(kind, sender, subject, k, payload, flags=flags, to=to)
 
     def json(
         self,
@@ -381,13 +439,16 @@ class Signer:
         obj: dict[str, Any],
         *,
         flags: int = 0,
+        to: Sequence[int] | None = None,
     ) -> bytes:
         payload = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
-        return self.encode(kind, sender, subject, k, payload, flags=flags)
+        return self.encode(kind, sender, subject, k, payload, flags=flags, to=to)
 
-    def float_stream(self, kind: Kind, sender: int, subject: int, n: int) -> FloatEncoder:
+    def float_stream(
+        self, kind: Kind, sender: int, subject: int, n: int, *, to: Sequence[int] | None = None
+    ) -> FloatEncoder:
         """The step-path encoder of one float stream with ``n`` values per message."""
-        return FloatEncoder(self, kind, sender, subject, n)
+        return FloatEncoder(self, kind, sender, subject, n, to=to)
 
 
 def _stream_head(kind: Kind, sender: int, subject: int, tag: bytes, n: int) -> tuple[bytes, bytes]:
@@ -399,9 +460,9 @@ def _stream_head(kind: Kind, sender: int, subject: int, tag: bytes, n: int) -> t
 
 class FloatEncoder:
     """Builds the float messages of one stream ``(kind, sender, subject)`` with ``n`` values,
-    flags 0: the same bytes as :meth:`Signer.floats`, with the fixed header fields packed once
-    (the per-step cost on the lock-step path is one join and one HMAC), or, with the compiled
-    step path, one C call."""
+    flags 0: the same bytes as :meth:`Signer.floats`, with the fixed header fields packed and
+    the receivers' keys looked up once (per step: one join and one HMAC per receiver), or,
+    with the compiled step path, one C call."""
 
     __slots__ = (
         "_signer",
@@ -411,19 +472,38 @@ class FloatEncoder:
         "_n",
         "_prefix",
         "_suffix",
-        "_key",
+        "_macs",
         "_seal",
+        "receivers",
     )
 
-    def __init__(self, signer: Signer, kind: Kind, sender: int, subject: int, n: int) -> None:
+    def __init__(
+        self,
+        signer: Signer,
+        kind: Kind,
+        sender: int,
+        subject: int,
+        n: int,
+        *,
+        to: Sequence[int] | None = None,
+    ) -> None:
         self._signer = signer
         self._kind, self._sender, self._subject, self._n = kind, sender, subject, n
         self._prefix, self._suffix = _stream_head(kind, sender, subject, signer._tag, n)
-        self._key = signer._key
+        if to is None:
+            to = signer.ring.receivers(int(kind), sender, subject)
+        self._macs = _macs(signer.ring, int(kind), sender, subject, to)
+        self.receivers = tuple(_U32.unpack(rb)[0] for rb, _ in self._macs)
         self._seal = (
             None
             if _NATIVE is None
-            else _NATIVE.Sealer(self._key, self._prefix, self._suffix, n).seal
+            else _NATIVE.Sealer(
+                [key for _, key in self._macs],
+                [r for r in self.receivers],
+                self._prefix,
+                self._suffix,
+                n,
+            ).seal
         )
 
     def encode(self, k: int, *arrays: np.ndarray | None) -> bytes:
@@ -434,7 +514,9 @@ class FloatEncoder:
             if out is not None:
                 return out  # type: ignore[no-any-return]
         if not _LITTLE:  # pragma: no cover - big-endian hosts take the general path
-            return self._signer.floats(self._kind, self._sender, self._subject, k, *arrays)
+            return self._signer.floats(
+                self._kind, self._sender, self._subject, k, *arrays, to=self.receivers
+            )
         parts = [self._prefix, _K_PACK(k), self._suffix]
         size = 0
         for a in arrays:
@@ -450,16 +532,27 @@ class FloatEncoder:
                 f"got {size // 8}"
             )
         body = b"".join(parts)
-        return body + _hmac_digest(self._key, body, "sha256")
+        return body + b"".join(rb + _hmac_digest(key, body, "sha256") for rb, key in self._macs)
+
+
+def _find_tag(data: bytes, end: int, me: bytes) -> int:
+    """The offset of receiver ``me``'s MAC in ``data`` (entries from ``end`` on), or -1."""
+    for off in range(end, len(data), ENTRY_SIZE):
+        if data[off : off + 4] == me:
+            return off + 4
+    return -1
 
 
 class Verifier:
-    """Checks messages of one run for one receiver and counts what it drops (module docstring)."""
+    """Checks messages of one run for one receiver (node ``me``; plant hosts: ``FMU_BASE +
+    p``) with the keys of ``ring``, and counts what it drops (module docstring)."""
 
-    def __init__(self, secret: bytes, run_id: str, *, role: str = "receiver") -> None:
+    def __init__(self, ring: Any, run_id: str, *, me: int, role: str = "receiver") -> None:
         self.run_id = run_id
         self.role = role
-        self._key = run_key(secret, run_id)
+        self.ring = ring
+        self.me = int(me)
+        self._me = _U32.pack(self.me)
         self._tag = run_tag(run_id)
         self._last: dict[tuple[int, int, int], int] = {}
         self.accepted = 0
@@ -478,6 +571,16 @@ class Verifier:
     def forget(self, kind: Kind, sender: int, subject: int) -> None:
         """Reset the k tracking of one stream."""
         self._last.pop((int(kind), sender, subject), None)
+
+    def authentic(self, data: bytes, kind: int, sender: int, subject: int, end: int) -> bool:
+        """Whether ``data`` carries a MAC for this receiver that verifies (constant time)."""
+        off = _find_tag(data, end, self._me)
+        if off < 0:
+            return False
+        key = self.ring.key(_channel(kind, sender, subject, self.me))
+        if key is None:
+            return False
+        return _compare_digest(_hmac_digest(key, data[:end], "sha256"), data[off : off + TAG_SIZE])
 
     def verify(
         self,
@@ -499,23 +602,29 @@ class Verifier:
         n_floats : expected number of float64 values (float kinds; None: any), or a function
             of k giving it.
         strict_version : a peer description; a version mismatch then raises ProtocolError
-            ("<peer> speaks ... version 2; this <role> speaks version 1").
+            ("<peer> speaks ... version 1; this <role> speaks version 2").
         """
         self.last_reason = None
         n = len(data)
-        if n < _MIN_SIZE or data[:4] != MAGIC:
+        if n < 6 or data[:4] != MAGIC:
             return self._reject("malformed")
         if data[4] != VERSION:
             if strict_version is not None:
                 check_version(data, peer=strict_version, me=self.role)
             return self._reject("version")
+        if n < _MIN_SIZE:
+            return self._reject("malformed")
         _, _, kind, flags, snd, sub, k, tag, plen = _HEADER_UNPACK(data)
-        end = n - TAG_SIZE
-        if plen != end - HEADER_SIZE:
+        end = HEADER_SIZE + plen
+        if end > n - ENTRY_SIZE or (n - end) % ENTRY_SIZE:
             return self._reject("malformed")
         if tag != self._tag:
             return self._reject("foreign_run")
-        if not _compare_digest(_hmac_digest(self._key, data[:end], "sha256"), data[end:]):
+        try:
+            ok = self.authentic(data, kind, snd, sub, end)
+        except ValueError:  # a kind without a channel
+            ok = False
+        if not ok:
             return self._reject("bad_mac")
         if flags & ~_KNOWN_FLAGS:
             return self._reject("malformed")
@@ -590,11 +699,11 @@ class FloatStream:
         "_stream",
         "_prefix",
         "_suffix",
-        "_size",
         "_end",
         "_n",
         "_zero",
         "_key",
+        "_me",
         "_last",
         "_check",
     )
@@ -614,14 +723,14 @@ class FloatStream:
         self._prefix, self._suffix = _stream_head(kind, sender, subject, verifier._tag, n)
         self._n = n
         self._end = HEADER_SIZE + 8 * n
-        self._size = self._end + TAG_SIZE
         self._zero = np.zeros(n)
-        self._key = verifier._key
+        self._key = verifier.ring.key(_channel(int(kind), sender, subject, verifier.me))
+        self._me = verifier._me
         self._last = verifier._last
         self._check = (
             None
-            if _NATIVE is None
-            else _NATIVE.Checker(self._key, self._prefix, self._suffix, n).check
+            if _NATIVE is None or self._key is None
+            else _NATIVE.Checker(self._key, verifier.me, self._prefix, self._suffix, n).check
         )
 
     def verify(
@@ -637,10 +746,14 @@ class FloatStream:
                 n = self._n
                 values = np.frombuffer(data, "<f8", n, HEADER_SIZE) if n else self._zero
                 return self._window(k, values, min_k, max_k)
+        end = self._end
+        size = len(data)
         if (
-            len(data) != self._size
+            size < end + ENTRY_SIZE
+            or (size - end) % ENTRY_SIZE
             or data[:16] != self._prefix
             or data[24:HEADER_SIZE] != self._suffix
+            or self._key is None
             or not _LITTLE
         ):
             msg = v.verify(
@@ -654,8 +767,10 @@ class FloatStream:
             )
             return None if msg is None else (msg.k, msg.values)  # type: ignore[return-value]
         v.last_reason = None
-        end = self._end
-        if not _compare_digest(_hmac_digest(self._key, data[:end], "sha256"), data[end:]):
+        off = _find_tag(data, end, self._me)
+        if off < 0 or not _compare_digest(
+            _hmac_digest(self._key, data[:end], "sha256"), data[off : off + TAG_SIZE]
+        ):
             v._reject("bad_mac")
             return None
         if self._n:
