@@ -30,10 +30,10 @@ from pathlib import Path
 
 from ...errors import BipformError
 from .cli_common import add_session_args, serve
+from .keyring import ProcessKey
 from .keys import validate_run_id
-from .wire import secret_from_hex
 
-__all__ = ["agent_main", "build_parser", "parse_agent_ids", "load_secret", "SECRET_ENV"]
+__all__ = ["agent_main", "build_parser", "parse_agent_ids", "load_process_key", "SECRET_ENV"]
 
 SECRET_ENV = "BIPFORM_SECRET"
 INJECT_ENV = "BIPFORM_INJECT"  # = runtime.INJECT_ENV (runtime imports zenoh: not here)
@@ -82,7 +82,14 @@ def build_parser(prog: str = "bipform agent") -> argparse.ArgumentParser:
         "--key-file",
         default=None,
         metavar="F",
-        help=f"file holding the run secret as hex (default: ${SECRET_ENV})",
+        help="this process's key file (written by bipform run; holds no run secret)",
+    )
+    p.add_argument(
+        "--key-fd",
+        type=int,
+        default=None,
+        metavar="N",
+        help="read the key from the inherited file descriptor N (how bipform run passes it)",
     )
     p.add_argument(
         "--join-timeout",
@@ -110,25 +117,36 @@ def build_parser(prog: str = "bipform agent") -> argparse.ArgumentParser:
     return p
 
 
-def load_secret(key_file: str | os.PathLike[str] | None) -> bytes:
-    """The run secret from ``key_file`` (hex), else from ``$BIPFORM_SECRET``.
+def load_process_key(
+    key_file: str | os.PathLike[str] | None, key_fd: int | None = None
+) -> ProcessKey:
+    """This process's key (protocol v2): from ``key_file``, else read whole from the inherited
+    file descriptor ``key_fd`` (how ``bipform run`` hands it to the processes it spawns), else
+    from ``$BIPFORM_SECRET`` (the key file's text).
 
-    Raises ValueError (usage: no secret, not hex) or BipformError (unreadable file)."""
+    Raises ValueError (usage: no key, not a key file) or BipformError (unreadable file)."""
     if key_file is not None:
         path = Path(key_file)
         try:
-            text = path.read_text(encoding="ascii")
+            text = path.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as exc:
             raise BipformError(f"--key-file {path}: {exc}") from exc
-        return secret_from_hex(text, source=f"--key-file {path}")
+        return ProcessKey.from_text(text, source=f"--key-file {path}")
+    if key_fd is not None:
+        try:
+            with os.fdopen(key_fd, "rb", closefd=True) as f:
+                text = f.read(1 << 16).decode("utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise BipformError(f"--key-fd {key_fd}: {exc}") from exc
+        return ProcessKey.from_text(text, source=f"--key-fd {key_fd}")
     env = os.environ.get(SECRET_ENV)
     if env is None:
-        raise ValueError(f"no run secret: pass --key-file F or set {SECRET_ENV} (hex)")
-    return secret_from_hex(env, source=SECRET_ENV)
+        raise ValueError("no key: pass --key-file F (the key file bipform run wrote)")
+    return ProcessKey.from_text(env, source=SECRET_ENV)
 
 
-def _secret(args: argparse.Namespace) -> bytes:
-    return load_secret(args.key_file)
+def _key(args: argparse.Namespace) -> ProcessKey:
+    return load_process_key(args.key_file, args.key_fd)
 
 
 def _parse_inject(text: str | None, source: str):
@@ -153,7 +171,13 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
             raise ValueError(
                 "--connect ENDPOINT is required (or -c CONFIG, or --multicast-scouting)"
             )
-        secret = _secret(args)
+        key = _key(args)
+        key.check_run(args.run, source="key")
+        if key.role != "agents" or not set(ids) <= key.ids:
+            raise ValueError(
+                f"key: the key of process {key.process!r} cannot host agents "
+                f"{','.join(map(str, ids))}"
+            )
         inject_text = args.inject if args.inject is not None else os.environ.get(INJECT_ENV)
         source = "--inject" if args.inject is not None else INJECT_ENV
         inject = _parse_inject(inject_text, source)
@@ -183,7 +207,7 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
         proc = PeerProcess(
             args.run,
             ids,
-            secret,
+            key,
             config=conf,
             join_timeout=args.join_timeout,
             log=log,

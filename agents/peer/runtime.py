@@ -73,7 +73,9 @@ import zenoh
 
 from ...errors import BipformError, PeerError, ProtocolError
 from ..control.laws import AgentConfig, AgentController
+from .keyring import JoinKeyRing, PeerKeyRing, ProcessKey, join_key
 from .keys import RunKeys
+from .sealing import open_keys
 from .wire import (
     FLAG_REPEAT,
     VERSION,
@@ -540,7 +542,9 @@ class PeerProcess:
     ----------
     run_id : the run to join.
     agent_ids : node ids (>= 1) hosted here, each configured by the orchestrator.
-    secret : the run's shared secret (>= 16 bytes).
+    key : this process's key (:class:`~bipform.agents.peer.keyring.ProcessKey`: its own
+        secret, never the run's); the orchestrator hands it the keys of its agents' links,
+        sealed, in each CONFIG reply.
     config : the Zenoh config (see :func:`make_zenoh_config`).
     join_timeout : seconds to wait for the orchestrator and the configurations.
     hello_period : seconds between join-time re-publications of eta_i(0) (and READY).
@@ -549,13 +553,17 @@ class PeerProcess:
         default ``socket.gethostname()``.
     inject : fault injection on this process's outgoing messages (:class:`InjectSpec`, or
         its text form); None (default): off, and nothing of it is on the message path.
+    alive_timeout : seconds without a signed message from the orchestrator (its CONTROL
+        beats every ``beat_period``, MEAS) after which it counts as gone, whatever the
+        liveliness token says (a token proves nothing: anyone can declare one).
+    beat_period : seconds between this process's signed BEAT messages once the run started.
     """
 
     def __init__(
         self,
         run_id: str,
         agent_ids: Sequence[int],
-        secret: bytes,
+        key: ProcessKey,
         *,
         config: zenoh.Config,
         join_timeout: float = 60.0,
@@ -563,6 +571,8 @@ class PeerProcess:
         log: Callable[[str], None] | None = None,
         host_name: str | None = None,
         inject: InjectSpec | str | None = None,
+        alive_timeout: float = 2.0,
+        beat_period: float = 0.1,
     ) -> None:
         self.keys = RunKeys(run_id)
         if isinstance(inject, str):
@@ -573,14 +583,26 @@ class PeerProcess:
         if not ids or any(i < 1 for i in ids) or len(set(ids)) != len(ids):
             raise ValueError(f"agents: expected distinct ids >= 1, got {list(agent_ids)}")
         self.agent_ids = tuple(ids)
-        self.signer = Signer(secret, run_id)
-        self._secret = secret
+        if not isinstance(key, ProcessKey):
+            raise TypeError(f"key: expected a ProcessKey, got {type(key).__name__}")
+        if key.run_id != run_id:
+            raise BipformError(f"key: key of run {key.run_id!r}, not of run {run_id!r}")
+        self.process_key = key
+        self.ring = PeerKeyRing()
+        self.signer = Signer(self.ring, run_id)
+        self._join_ring = JoinKeyRing(join_key(key.secret, run_id))
+        self._join_signer = Signer(self._join_ring, run_id)
+        self.alive_timeout = float(alive_timeout)
+        self.beat_period = float(beat_period)
+        self._orch_seen = time.monotonic()  # the last signed message of the orchestrator
+        self._beat_k = 0
+        self.forged_replies = 0
         self._config = config
         self.join_timeout = float(join_timeout)
         self.hello_period = float(hello_period)
         self._log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._proc_verifier = Verifier(secret, run_id, role="agent process")
+        self._proc_verifier = Verifier(self.ring, run_id, me=ids[0], role="agent process")
         self._hosted: list[_Hosted] = []
         self._eta_subs: dict[int, list[int]] = {}  # node j -> hosted slots with j as in-link
         self._local_ids: frozenset[int] = frozenset(self.agent_ids)
@@ -687,7 +709,7 @@ class PeerProcess:
     def _fetch_config(self, i: int, deadline: float) -> AgentConfig:
         s = self._session
         assert s is not None
-        join = self.signer.json(
+        join = self._join_signer.json(
             Kind.JOIN,
             i,
             i,
@@ -695,26 +717,37 @@ class PeerProcess:
             {
                 "agent": i,
                 "agents": list(self.agent_ids),
+                "process": self.process_key.process,
                 "pid": os.getpid(),
                 "host": self.host_name,
                 "protocol": VERSION,
             },
         )
-        verifier = Verifier(self._secret, self.keys.run_id, role="agent")
+        # every reply counts (consolidation off): an outsider's queryable on config/agent/*
+        # can add replies but cannot displace the orchestrator's, which is the one that
+        # verifies; the others are counted as forged (specs/protocol.md 9)
+        verifier = Verifier(self._join_ring, self.keys.run_id, me=i, role=f"agent {i}")
+        forged: list[str] = []
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
+                detail = ""
+                if forged:
+                    detail = (
+                        f"; {len(forged)} forged or unauthenticated replies rejected "
+                        f"(someone else answers the configuration query; last: {forged[-1]})"
+                    )
                 raise PeerError(
-                    f"agent {i}: no configuration from {self.keys.config(i)} within "
-                    f"{self.join_timeout:g} s"
+                    f"agent {i}: no authentic configuration from {self.keys.config(i)} within "
+                    f"{self.join_timeout:g} s{detail}"
                 )
             s.get(
                 self.keys.config(i),
                 zenoh.handlers.Callback(_reply_cb(self._q), _done_cb(self._q), indirect=False),
                 payload=join,
                 timeout=min(remaining, 5.0),
+                consolidation=zenoh.ConsolidationMode.NONE,
             )
-            errors: list[str] = []
             cfg: AgentConfig | None = None
             while True:
                 ev = self._get(deadline + 1.0)
@@ -725,32 +758,54 @@ class PeerProcess:
                     raise _Interrupted(val)
                 if tag == _EV_REPLY_DONE:
                     break
-                if tag != _EV_REPLY:
-                    continue
-                if data[:1] == b"E":
-                    errors.append(data[1:].decode("utf-8", "replace"))
+                if tag != _EV_REPLY or cfg is not None:
                     continue
                 body = data[1:]
+                if data[:1] == b"E" and body[:4] != b"BIPF":
+                    # plain text: a v1 orchestrator's refusal, or anyone's; not authenticated
+                    forged.append(f"unauthenticated refusal: {body.decode('utf-8', 'replace')}")
+                    self.forged_replies += 1
+                    continue
                 check_version(body, peer="orchestrator", me=f"agent {i}")
                 msg = verifier.verify(body, kinds=Kind.CONFIG, sender=0, subject=i)
                 if msg is None or msg.obj is None:
-                    errors.append(f"configuration reply rejected ({verifier.last_reason})")
+                    forged.append(f"configuration reply rejected ({verifier.last_reason})")
+                    self.forged_replies += 1
+                    verifier.forget(Kind.CONFIG, 0, i)
                     continue
+                verifier.forget(Kind.CONFIG, 0, i)
+                if "error" in msg.obj:  # a signed refusal
+                    raise PeerError(
+                        f"agent {i}: orchestrator refused to configure it: {msg.obj['error']}"
+                    )
                 try:
                     cfg = AgentConfig.from_json(msg.obj["config"])
+                    keys, out = open_keys(
+                        self.process_key.secret,
+                        self.keys.run_id,
+                        i,
+                        msg.obj["keys"],
+                        who=f"agent {i}",
+                    )
                 except (KeyError, TypeError, ValueError) as exc:
                     raise ProtocolError(
                         f"agent {i}: unusable configuration from the orchestrator: {exc!r}"
                     ) from exc
+                self.ring.add(keys, out=out)
+            if forged:
+                self._log(
+                    f"bipform agent {i}: {len(forged)} forged configuration replies rejected "
+                    f"so far ({forged[-1]})"
+                )
             if cfg is not None:
                 if cfg.i != i:
                     raise ProtocolError(
                         f"agent {i}: orchestrator sent the configuration of agent {cfg.i}"
                     )
+                self._orch_seen = time.monotonic()
                 return cfg
-            if errors:
-                raise PeerError(f"agent {i}: orchestrator refused to configure it: {errors[0]}")
-            # no queryable answered yet: the orchestrator is still coming up
+            # no authentic reply yet: the orchestrator is still coming up (or someone else
+            # answered): ask again
             time.sleep(0.05)
 
     def _setup(self, configs: list[AgentConfig]) -> None:
@@ -762,7 +817,7 @@ class PeerProcess:
         for slot, cfg in enumerate(configs):
             h = int(cfg.eta0.shape[0])
             n_x = 0 if cfg.xhat0 is None else int(cfg.xhat0.shape[0])
-            v = Verifier(self._secret, self.keys.run_id, role=f"agent {cfg.i}")
+            v = Verifier(self.ring, self.keys.run_id, me=cfg.i, role=f"agent {cfg.i}")
             hosted = _Hosted(
                 cfg=cfg,
                 ctl=AgentController(cfg),
@@ -881,24 +936,31 @@ class PeerProcess:
                 self._publish_eta(h, 0, h.ctl.eta, flags=FLAG_REPEAT)
 
     def _loop(self) -> int:
-        next_hello = time.monotonic()
+        next_hello = next_beat = time.monotonic()
         while True:
+            now = time.monotonic()
             if not self._started:
-                now = time.monotonic()
                 if now >= next_hello:
                     self._hello()
                     next_hello = now + self.hello_period
-                ev = self._get(next_hello)
-                if ev is None:
-                    continue
-            elif self._timed:
-                ev = self._get(self._link_deadline())
-                if ev is None:
-                    self._check_links()
-                    continue
+                due = next_hello
             else:
-                ev = self._get(None)
-                assert ev is not None
+                if now >= next_beat:
+                    self._beat()
+                    next_beat = now + self.beat_period
+                due = next_beat
+                if self._timed:
+                    link = self._link_deadline()
+                    if link is not None and link < due:
+                        due = link
+            silent = self._orch_seen + self.alive_timeout
+            if now >= silent:
+                return self._orchestrator_silent(now)
+            ev = self._get(min(due, silent))
+            if ev is None:
+                if self._started and self._timed:
+                    self._check_links()
+                continue
             tag, val, data = ev
             with self._lock:
                 status = self._on_event(tag, val, data)
@@ -906,6 +968,23 @@ class PeerProcess:
                     self._go_direct()
             if status is not None:
                 return status
+
+    def _beat(self) -> None:
+        """Signed liveness (specs/protocol.md 12.1): one BEAT per hosted agent."""
+        self._beat_k += 1
+        for h in self._hosted:
+            h.pub_u.put(self.signer.json(Kind.BEAT, h.i, h.i, self._beat_k, {}))
+
+    def _orchestrator_silent(self, now: float) -> int:
+        self.exit_reason = (
+            f"orchestrator of run {self.keys.run_id} silent for "
+            f"{now - self._orch_seen:.1f} s at step {self._step_text()}: no signed message "
+            f"within {self.alive_timeout:g} s (its liveliness token "
+            f"{self.keys.alive_orchestrator} is still present, so someone else declares it: "
+            "a forged token)"
+        )
+        self._log(f"error: bipform {self.name}: {self.exit_reason}")
+        return EXIT_ERROR
 
     def _on_data(self, tag: int, val: int, data: bytes) -> None:
         if tag == _EV_ETA:
@@ -943,6 +1022,7 @@ class PeerProcess:
         msg = self._proc_verifier.verify(data, kinds=Kind.CONTROL, sender=0, subject=0)
         if msg is None or msg.obj is None:
             return None
+        self._orch_seen = time.monotonic()
         cmd = msg.obj.get("cmd")
         if cmd == "probe":
             self._probed = True
@@ -1062,6 +1142,7 @@ class PeerProcess:
         if got is None:
             return
         self._started = True  # the first measurement also ends the join
+        self._orch_seen = time.monotonic()
         k, values = got
         h.meas[k] = values if values.size else None
         self._advance(h)

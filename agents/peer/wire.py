@@ -572,12 +572,16 @@ class Verifier:
         """Reset the k tracking of one stream."""
         self._last.pop((int(kind), sender, subject), None)
 
-    def authentic(self, data: bytes, kind: int, sender: int, subject: int, end: int) -> bool:
-        """Whether ``data`` carries a MAC for this receiver that verifies (constant time)."""
-        off = _find_tag(data, end, self._me)
+    def authentic(
+        self, data: bytes, kind: int, sender: int, subject: int, end: int, me: int | None = None
+    ) -> bool:
+        """Whether ``data`` carries a MAC for this receiver (or ``me``) that verifies (constant
+        time)."""
+        me = self.me if me is None else me
+        off = _find_tag(data, end, self._me if me == self.me else _U32.pack(me))
         if off < 0:
             return False
-        key = self.ring.key(_channel(kind, sender, subject, self.me))
+        key = self.ring.key(_channel(kind, sender, subject, me))
         if key is None:
             return False
         return _compare_digest(_hmac_digest(key, data[:end], "sha256"), data[off : off + TAG_SIZE])
@@ -593,6 +597,7 @@ class Verifier:
         max_k: int | None = None,
         n_floats: int | Callable[[int], int] | None = None,
         strict_version: str | None = None,
+        me: int | None = None,
     ) -> Message | None:
         """The verified message, or None (dropped and counted).
 
@@ -603,6 +608,8 @@ class Verifier:
             of k giving it.
         strict_version : a peer description; a version mismatch then raises ProtocolError
             ("<peer> speaks ... version 1; this <role> speaks version 2").
+        me : the receiver whose MAC is checked (default: this verifier's; a plant host serves
+            several participants, ``FMU_BASE + p`` each).
         """
         self.last_reason = None
         n = len(data)
@@ -621,7 +628,7 @@ class Verifier:
         if tag != self._tag:
             return self._reject("foreign_run")
         try:
-            ok = self.authentic(data, kind, snd, sub, end)
+            ok = self.authentic(data, kind, snd, sub, end, me)
         except ValueError:  # a kind without a channel
             ok = False
         if not ok:

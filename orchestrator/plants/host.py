@@ -60,8 +60,10 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from ...agents.peer.cli_common import add_session_args, serve
+from ...agents.peer.keyring import JoinKeyRing, PeerKeyRing, ProcessKey, join_key
 from ...agents.peer.keys import RunKeys, validate_run_id
-from ...agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version
+from ...agents.peer.sealing import open_keys
+from ...agents.peer.wire import FMU_BASE, VERSION, Kind, Signer, Verifier, check_version
 from ...errors import BipformError, ParticipantError, PeerError, ProtocolError
 
 if TYPE_CHECKING:
@@ -265,7 +267,8 @@ class PlantHost:
     ----------
     run_id : the run to join.
     fmus : ``[(participant name, FMU path), ...]``.
-    secret : the run's shared secret (>= 16 bytes).
+    key : this host's key (:class:`~bipform.agents.peer.keyring.ProcessKey`, process
+        ``plants/<p>,...``); the orchestrator hands it its participants' keys, sealed.
     config : the Zenoh config (see :func:`bipform.agents.peer.runtime.make_zenoh_config`).
     join_timeout : seconds to wait for the orchestrator and the configuration.
     host_name : how the orchestrator's messages name this host (default: the host name).
@@ -276,7 +279,7 @@ class PlantHost:
         self,
         run_id: str,
         fmus: Sequence[tuple[str, str | os.PathLike[str]]],
-        secret: bytes,
+        key: ProcessKey,
         *,
         config: zenoh.Config,
         join_timeout: float = 60.0,
@@ -297,9 +300,15 @@ class PlantHost:
             if not p.is_file():
                 raise BipformError(f"participant {name}: FMU file not found: {p}")
             self._served.append(_Served(name=name, path=p, sha256=fmu_sha256(p)))
-        self.signer = Signer(secret, run_id)
-        self.verifier = Verifier(secret, run_id, role="plant host")
-        self._secret = secret
+        if key.role != "plants":
+            raise BipformError(f"key: the key of process {key.process!r} is not a plant host's")
+        key.check_run(run_id)
+        self.process_key = key
+        self.ring = PeerKeyRing()
+        self.signer = Signer(self.ring, run_id)
+        first = FMU_BASE + min(key.ids)
+        self.verifier = Verifier(self.ring, run_id, me=first, role="plant host")
+        self._join_ring = JoinKeyRing(join_key(key.secret, run_id))
         self._config = config
         self.join_timeout = float(join_timeout)
         self.host_name = host_name or socket.gethostname()
@@ -418,7 +427,7 @@ class PlantHost:
         import zenoh
 
         s = self._session
-        join = self.signer.json(
+        join = Signer(self._join_ring, self.keys.run_id).json(
             Kind.PLANT_JOIN,
             0,
             0,
@@ -428,11 +437,12 @@ class PlantHost:
                     srv.name: {"sha256": srv.sha256, "fmu": srv.path.name} for srv in self._served
                 },
                 "host": self.host_name,
+                "process": self.process_key.process,
                 "pid": os.getpid(),
                 "protocol": VERSION,
             },
         )
-        verifier = Verifier(self._secret, self.keys.run_id, role="plant host")
+        verifier = Verifier(self._join_ring, self.keys.run_id, me=FMU_BASE, role="plant host")
         q = self._q
 
         def on_reply(reply: zenoh.Reply) -> None:
@@ -457,6 +467,7 @@ class PlantHost:
                 zenoh.handlers.Callback(on_reply, on_done, indirect=False),
                 payload=join,
                 timeout=min(remaining, 5.0),
+                consolidation=zenoh.ConsolidationMode.NONE,
             )
             errors: list[str] = []
             plants: dict[str, dict[str, Any]] | None = None
@@ -477,9 +488,17 @@ class PlantHost:
                 body = data[1:]
                 check_version(body, peer="orchestrator", me="plant host")
                 msg = verifier.verify(body, kinds=Kind.PLANT_CONFIG, sender=0, subject=0)
+                verifier.forget(Kind.PLANT_CONFIG, 0, 0)
                 if msg is None or msg.obj is None:
                     errors.append(f"configuration reply rejected ({verifier.last_reason})")
                     continue
+                try:
+                    keys, _ = open_keys(
+                        self.process_key.secret, self.keys.run_id, 0, msg.obj["keys"], who=self.name
+                    )
+                except (KeyError, TypeError) as exc:
+                    raise ProtocolError(f"{self.name}: unusable configuration: {exc!r}") from exc
+                self.ring.add(keys)
                 got = msg.obj.get("plants")
                 if not isinstance(got, dict) or any(srv.name not in got for srv in self._served):
                     raise ProtocolError(f"{self.name}: unusable configuration: {msg.obj!r}")
@@ -525,7 +544,13 @@ class PlantHost:
     def _on_call(self, srv: _Served, data: bytes) -> None:
         nxt = srv.last_n + 1  # calls are sequential: only the next number is accepted
         msg = self.verifier.verify(
-            data, kinds=_CALLS, sender=0, subject=srv.index, min_k=nxt, max_k=nxt
+            data,
+            kinds=_CALLS,
+            sender=0,
+            subject=srv.index,
+            min_k=nxt,
+            max_k=nxt,
+            me=FMU_BASE + srv.index,
         )
         if msg is None:
             return
@@ -674,7 +699,7 @@ def build_parser(prog: str = "bipform plant-host") -> argparse.ArgumentParser:
         "--key-file",
         default=None,
         metavar="F",
-        help="file holding the run secret as hex (default: $BIPFORM_SECRET)",
+        help="this host's key file (written by bipform run; holds no run secret)",
     )
     p.add_argument(
         "--join-timeout",
@@ -696,7 +721,7 @@ def build_parser(prog: str = "bipform plant-host") -> argparse.ArgumentParser:
 
 def plant_host_main(argv: Sequence[str] | None = None, *, prog: str = "bipform plant-host") -> int:
     """Parse ``argv`` and serve the FMUs until the run ends; return the exit status."""
-    from ...agents.peer.main import load_secret
+    from ...agents.peer.main import load_process_key
 
     parser = build_parser(prog)
     try:
@@ -716,7 +741,7 @@ def plant_host_main(argv: Sequence[str] | None = None, *, prog: str = "bipform p
             raise ValueError(
                 "--connect ENDPOINT is required (or -c CONFIG, or --multicast-scouting)"
             )
-        secret = load_secret(args.key_file)
+        secret = load_process_key(args.key_file)
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

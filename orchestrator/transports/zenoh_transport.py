@@ -61,6 +61,7 @@ close()
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import secrets
@@ -84,6 +85,13 @@ import numpy as np
 import zenoh
 
 from ...agents.control.laws import AgentConfig
+from ...agents.peer.keyring import (
+    ProcessKey,
+    RunKeyRing,
+    agents_label,
+    parse_process_label,
+    plants_label,
+)
 from ...agents.peer.keys import RunKeys
 from ...agents.peer.runtime import (
     INJECT_ENV,
@@ -95,7 +103,10 @@ from ...agents.peer.runtime import (
     queue_callback,
     token_callback,
 )
+from ...agents.peer.sealing import seal_keys
 from ...agents.peer.wire import (
+    FMU_BASE,
+    HEADER_SIZE,
     VERSION,
     FloatEncoder,
     FloatStream,
@@ -127,6 +138,7 @@ _QUERIES = (_EV_QUERY, _EV_PQUERY)
 _PLANT_REPLIES = frozenset({Kind.PLANT_VALUES, Kind.PLANT_INFO, Kind.PLANT_ERROR})
 
 _PROBE_PERIOD = 0.05
+_BEAT_PERIOD = 0.1  # signed CONTROL beats once the run started (specs/protocol.md 12.1)
 _POLL_PERIOD = 0.25
 _EV_UWAKE = 7  # every agent's U of the step being collected has (probably) arrived
 _K_PACK = struct.Struct("<Q").pack
@@ -321,6 +333,13 @@ class ZenohTransport:
         self._refused: dict[int, str] = {}
         self._closed = False
         self._ctl_seq = 0
+        self._ctl_lock = threading.Lock()
+        self._beats: threading.Thread | None = None
+        self._beats_stop = threading.Event()
+        self._seen: dict[int, float] = {}  # agent -> last signed message (monotonic s)
+        self.alive_timeout = 2.0  # s without a signed message: the agent counts as gone
+        self.key_files: dict[str, Path] = {}
+        self.forged_joins = 0
         self._sizes: list[tuple[int, int, int]] = []
         self._meas_sizes: list[int] = []
         # the step path (see _exchange): encoders of r / MEAS, checkers of U, and the U
@@ -392,8 +411,15 @@ class ZenohTransport:
             for c in self._configs
         ]
         self._secret = setup.secret or secrets.token_bytes(32)
-        self.signer = Signer(self._secret, setup.run_id)
-        self.verifier = Verifier(self._secret, setup.run_id, role="orchestrator")
+        out: dict[int, list[int]] = {}
+        for c in self._configs:
+            for j, _ in c.in_links:
+                out.setdefault(int(j), []).append(c.i)
+        self.ring = RunKeyRing(
+            self._secret, setup.run_id, out=out, control=[c.i for c in self._configs]
+        )
+        self.signer = Signer(self.ring, setup.run_id)
+        self.verifier = Verifier(self.ring, setup.run_id, me=0, role="orchestrator")
         h0 = int(self._configs[0].eta0.shape[0])
         self._enc_r = self.signer.float_stream(Kind.ETA, 0, 0, h0)
         self._enc_meas = [
@@ -425,6 +451,9 @@ class ZenohTransport:
             if bad:
                 raise BipformError(f"agent_hosts: run {self.run_id} has no agent {bad[0]}")
             self._bind_plants()
+            self.ring.control = tuple(
+                sorted([c.i for c in self._configs] + [FMU_BASE + p for p in self._rp_by_index])
+            )
             self._open()
             self._declare()
             if self._external_groups() or self._remote:
@@ -476,6 +505,10 @@ class ZenohTransport:
             self._wait_joined(self.join_timeout)
             self._control("start")
             self._started = True
+            now = time.monotonic()
+            for c in self._configs:
+                self._seen[c.i] = max(self._seen.get(c.i, now), now)
+            self._start_beats()
         except BaseException as exc:
             self._failed = self._failed or f"start failed: {exc}"
             raise
@@ -647,37 +680,62 @@ class ZenohTransport:
             self._tmp = Path(tempfile.mkdtemp(prefix=f"bipform-{self.run_id}-"))
         return self._tmp
 
+    def process_key(self, label: str) -> ProcessKey:
+        """The key of the remote process ``label`` (``"agents/1,2"``, ``"plants/0,6"``)."""
+        return ProcessKey(self.run_id, label, self.ring.process_secret(label))
+
     def _spawn(self, join_timeout: float) -> None:
         env = dict(os.environ)
-        env["BIPFORM_SECRET"] = self._secret.hex()
+        env.pop("BIPFORM_SECRET", None)  # keys go over a pipe, never the environment
         self._finalizer = weakref.finalize(self, _kill_children, self._children)
         for group in self._spawn_groups():
-            argv = [
-                self._python,
-                "-m",
-                "bipform.agents.peer.main",
-                *self._agent_args(group, join_timeout),
-            ]
-            # only what this transport was asked for: an inherited variable does not leak
-            env[INJECT_ENV] = self._agent_inject_of(group) or "off"
-            proc = subprocess.Popen(
-                argv,
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                env=dict(env),
-                close_fds=True,
-            )
+            rfd, wfd = os.pipe()
+            try:
+                # the key (< 200 B) fits the pipe's buffer: written whole before the child runs
+                os.write(wfd, self.process_key(agents_label(group)).to_text().encode())
+                os.close(wfd)
+                wfd = -1
+                argv = [
+                    self._python,
+                    "-m",
+                    "bipform.agents.peer.main",
+                    *self._agent_args(group, join_timeout),
+                    "--key-fd",
+                    str(rfd),
+                ]
+                # only what this transport was asked for: an inherited variable does not leak
+                env[INJECT_ENV] = self._agent_inject_of(group) or "off"
+                proc = subprocess.Popen(
+                    argv,
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                    env=dict(env),
+                    close_fds=True,
+                    pass_fds=(rfd,),
+                )
+            finally:
+                os.close(rfd)
+                if wfd >= 0:
+                    os.close(wfd)
             self._children.append(_Child(group, proc))
             self.commands.append(shlex.join(argv))
 
     def _announce(self, join_timeout: float) -> None:
-        """Write the key file; print the command of every process on another host."""
-        path = self._key_file or (self._tmpdir() / "run.key")
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(self._secret.hex() + "\n")
-        self.key_file = path
+        """Write one key file per process on another host (its own secret only, never the
+        run's); print the command of every such process."""
+        base = self._key_file or (self._tmpdir() / "run.key")
+        self.key_file = base
+
+        def write_key(label: str) -> Path:
+            tail = label.replace("/", "-")
+            path = base.with_name(f"{base.stem}.{tail}{base.suffix or '.key'}")
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w") as f:
+                f.write(self.process_key(label).to_text())
+            self.key_files[label] = path
+            return path
+
         printing = self._on_command is None
 
         def say(text: str) -> None:
@@ -692,6 +750,7 @@ class ZenohTransport:
             text = self._agent_inject_of(group)
             if text is not None and InjectSpec.parse(text) is not None:
                 argv += ["--inject", text]
+            path = write_key(agents_label(group))
             lines.append((host, shlex.join([*argv, "--key-file", str(path)])))
         by_host: dict[str, list[RemotePlant]] = {}
         for rp in sorted(self._remote.values(), key=lambda r: r.index or 0):
@@ -705,11 +764,12 @@ class ZenohTransport:
             label = None if host.startswith("\0") else host
             if label is not None:
                 argv += ["--host-name", label]
+            path = write_key(plants_label(rp.index or 0 for rp in rps))
             lines.append((label, shlex.join([*argv, "--key-file", str(path)])))
         if printing:
             say(
-                f"bipform: run {self.run_id}: start these on the other hosts (the run secret "
-                f"is in {path}: copy it there, mode 0600):"
+                f"bipform: run {self.run_id}: start these on the other hosts (each with its "
+                "own key file: copy it there, mode 0600; it holds that process's key only):"
             )
             loop = [ep for ep in self._child_connect if _is_loopback(ep)]
             if loop and any(h is not None for h, _ in lines):
@@ -862,14 +922,42 @@ class ZenohTransport:
                 self._refused[i] = str(exc)
                 self.verifier.rejected["version"] = self.verifier.rejected.get("version", 0) + 1
                 return
-            self.verifier.forget(Kind.JOIN, i, i)  # a restarted agent may ask again
-            msg = self.verifier.verify(payload, kinds=Kind.JOIN, sender=i, subject=i)
-            if msg is None or msg.obj is None:
-                query.reply_err(f"join of agent {i} rejected ({self.verifier.last_reason})")
+            label = _claimed_process(payload)
+            try:
+                role, ids = parse_process_label(label or "")
+            except ValueError:
+                role, ids = "", frozenset()
+            if role != "agents" or i not in ids:
+                self._count("bad_mac")
+                self.forged_joins += 1
+                query.reply_err(
+                    f"join of agent {i} rejected (no key of a process hosting agent {i}: "
+                    f"process {label!r})"
+                )
                 return
+            ring = self.ring.join_ring(label)  # type: ignore[arg-type]
+            verifier = Verifier(ring, self.run_id, me=0, role="orchestrator")
+            msg = verifier.verify(payload, kinds=Kind.JOIN, sender=i, subject=i)
+            signer = Signer(ring, self.run_id)
+            if msg is None or msg.obj is None:
+                self._count(verifier.last_reason or "malformed")
+                self.forged_joins += 1
+                text = f"join of agent {i} rejected ({verifier.last_reason})"
+                # signed with the key of the process the JOIN claims: only that process
+                # can take the refusal as the orchestrator's
+                query.reply_err(signer.json(Kind.CONFIG, 0, i, 0, {"error": text}))
+                return
+            self.verifier.accepted += 1
             cfg = self._configs[self._slot[i]]
             self._joined[i] = msg.obj
-            reply = self.signer.json(
+            sealed = seal_keys(
+                self.ring.process_secret(label),  # type: ignore[arg-type]
+                self.run_id,
+                i,
+                self.ring.agent_keys(i),
+                out={i: self.ring.out.get(i, ())},
+            )
+            reply = signer.json(
                 Kind.CONFIG,
                 0,
                 i,
@@ -879,11 +967,16 @@ class ZenohTransport:
                     "run": self.run_id,
                     "protocol": VERSION,
                     "timeout": self.timeout,
+                    "keys": sealed,
                 },
             )
             query.reply(query.key_expr, reply)
         finally:
             query.drop()
+
+    def _count(self, reason: str) -> None:
+        """Count a message dropped by a verifier other than :attr:`verifier`."""
+        self.verifier.rejected[reason] = self.verifier.rejected.get(reason, 0) + 1
 
     def _on_u(self, slot: int, data: bytes, step: int | None) -> None:
         """Verify one message on agent ``slot``'s u key that is not an awaited U (see
@@ -901,10 +994,15 @@ class ZenohTransport:
                     data, kinds=Kind.U, sender=i, subject=i, min_k=step, max_k=step, n_floats=n
                 )
             return
+        if kind == Kind.BEAT:
+            if v.verify(data, kinds=Kind.BEAT, sender=i, subject=i) is not None:
+                self._seen[i] = time.monotonic()
+            return
         if kind == Kind.READY:
             msg = v.verify(data, kinds=Kind.READY, sender=i, subject=i)
             if msg is not None:
                 self._ready.add(i)
+                self._seen[i] = time.monotonic()
             return
         if kind == Kind.STATS:
             msg = v.verify(data, kinds=Kind.STATS, sender=i, subject=i)
@@ -951,11 +1049,55 @@ class ZenohTransport:
                 )
 
     def _control(self, cmd: str, **extra: Any) -> int:
-        self._ctl_seq += 1
-        self._pub_ctl.put(
-            self.signer.json(Kind.CONTROL, 0, 0, self._ctl_seq, {"cmd": cmd, **extra})
-        )
-        return self._ctl_seq
+        with self._ctl_lock:  # the beat thread puts CONTROL too: one sequence
+            self._ctl_seq += 1
+            seq = self._ctl_seq
+            self._pub_ctl.put(self.signer.json(Kind.CONTROL, 0, 0, seq, {"cmd": cmd, **extra}))
+        return seq
+
+    def _start_beats(self) -> None:
+        """Signed liveness of the orchestrator: CONTROL beat every _BEAT_PERIOD until close
+        (an agent that hears no signed message for its alive timeout stops, whatever the
+        liveliness token says)."""
+        stop = self._beats_stop
+
+        def run() -> None:
+            while not stop.wait(_BEAT_PERIOD):
+                try:
+                    self._control("beat")
+                except Exception:  # noqa: BLE001 - the session is closing
+                    return
+
+        self._beats = threading.Thread(target=run, name="bipform-beats", daemon=True)
+        self._beats.start()
+
+    def _stop_beats(self) -> None:
+        self._beats_stop.set()
+        if self._beats is not None:
+            self._beats.join(2.0)
+            self._beats = None
+
+    def _check_silent(self, k: int, replies: list[AgentReply | None]) -> None:
+        """Fail step k when an agent whose U(k) is missing sent no signed message for
+        :attr:`alive_timeout` (its liveliness token may be anyone's)."""
+        now = time.monotonic()
+        for c, rep in zip(self._configs, replies, strict=True):
+            if rep is not None:
+                continue
+            seen = self._seen.get(c.i)
+            if seen is not None and now - seen > self.alive_timeout:
+                token = (
+                    f"its liveliness token {self.keys.alive_agent(c.i)} is still present: "
+                    "someone else declares it (a forged token)"
+                    if c.i in self._alive
+                    else "its liveliness token is gone too"
+                )
+                self._drain_errors(0.2)
+                raise PeerError(
+                    f"agent {c.i} ({c.name}){self._host_of(c.i)} silent during step {k} of run "
+                    f"{self.run_id}: no signed message for {now - seen:.1f} s ({token})"
+                    f"{self._child_note(c.i)}"
+                )
 
     # -- plant hosts -------------------------------------------------------------------------
     def _plant_text(self, rp: RemotePlant) -> str:
@@ -972,11 +1114,23 @@ class ZenohTransport:
             except ProtocolError as exc:
                 query.reply_err(str(exc))
                 return
-            self.verifier.forget(Kind.PLANT_JOIN, 0, 0)  # every host joins with k = 0
-            msg = self.verifier.verify(payload, kinds=Kind.PLANT_JOIN, sender=0, subject=0)
-            if msg is None or msg.obj is None:
-                query.reply_err(f"plant host join rejected ({self.verifier.last_reason})")
+            label = _claimed_process(payload)
+            try:
+                role, served = parse_process_label(label or "")
+            except ValueError:
+                role, served = "", frozenset()
+            if role != "plants":
+                self._count("bad_mac")
+                query.reply_err(f"plant host join rejected (no plant host key: {label!r})")
                 return
+            ring = self.ring.join_ring(label)  # type: ignore[arg-type]
+            verifier = Verifier(ring, self.run_id, me=0, role="orchestrator")
+            msg = verifier.verify(payload, kinds=Kind.PLANT_JOIN, sender=0, subject=0)
+            if msg is None or msg.obj is None:
+                self._count(verifier.last_reason or "malformed")
+                query.reply_err(f"plant host join rejected ({verifier.last_reason})")
+                return
+            self.verifier.accepted += 1
             asked = msg.obj.get("participants")
             host = str(msg.obj.get("host") or "?")
             if not isinstance(asked, dict) or not asked:
@@ -1005,6 +1159,12 @@ class ZenohTransport:
                 if rp.setup_done and not rp.ended:
                     problems.append(f"{name}: already served by {self._plant_text(rp)}")
                     continue
+                if rp.index not in served:
+                    problems.append(
+                        f"{name}: the key of plant host process {label!r} does not cover "
+                        f"participant {rp.index}"
+                    )
+                    continue
                 plants[name] = {"index": rp.index, **rp.settings}
             if problems:
                 query.reply_err("; ".join(problems))
@@ -1014,7 +1174,11 @@ class ZenohTransport:
                 rp.host = host
                 rp.pid = msg.obj.get("pid")
                 rp.joined = True
-            reply = self.signer.json(
+            keys = {}
+            for name in plants:
+                pi = self._remote[name].index
+                keys[f"fmu/{pi}"] = self.ring.key(f"fmu/{pi}")
+            reply = Signer(ring, self.run_id).json(
                 Kind.PLANT_CONFIG,
                 0,
                 0,
@@ -1024,6 +1188,12 @@ class ZenohTransport:
                     "run": self.run_id,
                     "protocol": VERSION,
                     "timeout": self.timeout,
+                    "keys": seal_keys(
+                        self.ring.process_secret(label),  # type: ignore[arg-type]
+                        self.run_id,
+                        0,
+                        {c: k for c, k in keys.items() if k is not None},
+                    ),
                 },
             )
             query.reply(query.key_expr, reply)
@@ -1282,6 +1452,7 @@ class ZenohTransport:
             replies: list[AgentReply | None] = [None] * len(self._configs)
             missing = len(replies)
             deadline = time.monotonic() + self.timeout
+            next_check = time.monotonic() + _POLL_PERIOD
             get = self._q.get
             while missing:
                 now = time.monotonic()
@@ -1293,6 +1464,7 @@ class ZenohTransport:
                     if not missing:
                         break
                     self._check_children(k)
+                    self._check_silent(k, replies)
                     if time.monotonic() >= deadline:
                         self._timeout_error(k, replies)
                     continue
@@ -1301,6 +1473,9 @@ class ZenohTransport:
                     missing -= self._on_step_u(val, data, k, replies)
                 elif tag != _EV_UWAKE:
                     self._handle_idle(ev, k)
+                if now >= next_check:  # beats keep the queue busy: check anyway
+                    next_check = now + _POLL_PERIOD
+                    self._check_silent(k, replies)
                 for slot, data in self._take_u(k):
                     missing -= self._on_step_u(slot, data, k, replies)
         finally:
@@ -1318,6 +1493,7 @@ class ZenohTransport:
         got = self._u_in[slot].verify(data, k, k)
         if got is None:
             return 0
+        self._seen[self._configs[slot].i] = time.monotonic()
         vals = got[1]
         m, h, n = self._sizes[slot]
         replies[slot] = AgentReply(
@@ -1456,6 +1632,7 @@ class ZenohTransport:
     def close(self) -> None:
         if self._closed:
             return
+        self._stop_beats()
         try:
             if self._session is not None:
                 if self._started and self._failed is None and self._stats_k != self._k:
@@ -1525,6 +1702,21 @@ class ZenohTransport:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _claimed_process(data: bytes) -> str | None:
+    """The ``"process"`` a JOIN (or PLANT_JOIN) claims, read before it is verified: it says
+    which process's join key verifies it."""
+    if len(data) < HEADER_SIZE:
+        return None
+    (plen,) = struct.unpack_from("<I", data, 32)
+    try:
+        obj = json.loads(data[HEADER_SIZE : HEADER_SIZE + plen].decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        return None
+    if not isinstance(obj, dict) or not isinstance(obj.get("process"), str):
+        return None
+    return str(obj["process"])
 
 
 def _is_loopback(endpoint: str) -> bool:
