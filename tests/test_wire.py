@@ -1,4 +1,4 @@
-"""Wire protocol v1 (bipform.agents.peer.wire) and key expressions (bipform.agents.peer.keys)."""
+"""Wire protocol v2 (bipform.agents.peer.wire) and key expressions (bipform.agents.peer.keys)."""
 
 from __future__ import annotations
 
@@ -22,20 +22,35 @@ from bipform.agents.peer.wire import (
     Verifier,
     check_version,
     peek_version,
-    run_key,
     run_tag,
     secret_from_hex,
 )
 
+from bipform.agents.peer.keyring import RunKeyRing
 from bipform.errors import ProtocolError
 
 SECRET = bytes(range(32))
 RUN = "run-1"
 
 
+class _Ring(RunKeyRing):
+    """Every channel derived from the secret (the join key too), every message for node 2
+    (the receiver the tests verify as) unless ``to`` says otherwise."""
+
+    def key(self, channel: str) -> bytes | None:
+        return super().key("join-of-the-tests" if channel == "join" else channel)
+
+    def receivers(self, kind: int, sender: int, subject: int) -> tuple[int, ...]:
+        return (2,)
+
+
+def ring(secret: bytes = SECRET, run: str = RUN) -> RunKeyRing:
+    return _Ring(secret, run)
+
+
 @pytest.fixture
 def pair() -> tuple[Signer, Verifier]:
-    return Signer(SECRET, RUN), Verifier(SECRET, RUN, role="agent 2")
+    return Signer(ring(), RUN), Verifier(ring(), RUN, me=2, role="agent 2")
 
 
 def eta(signer: Signer, k: int, values=(1.0, -2.5, 3e-300, 0.1), sender: int = 1, flags: int = 0):
@@ -50,26 +65,26 @@ def check(v: Verifier, data: bytes, **kw):
 
 # -- layout -----------------------------------------------------------------------------------
 def test_layout_byte_by_byte() -> None:
-    s = Signer(SECRET, RUN)
+    r = RunKeyRing(SECRET, RUN, out={3: (1, 5)})
+    s = Signer(r, RUN)
     vals = np.array([1.5, -0.25])
-    data = s.floats(Kind.U, 3, 3, 258, vals)
-    assert HEADER_SIZE == 36 and TAG_SIZE == 32
-    assert len(data) == 36 + 16 + 32
+    data = s.floats(Kind.ETA, 3, 3, 258, vals)
+    assert HEADER_SIZE == 36 and TAG_SIZE == 32 and wire.ENTRY_SIZE == 36
+    assert len(data) == 36 + 16 + 2 * 36  # one MAC entry per out-neighbour of 3
     assert data[0:4] == MAGIC == b"BIPF"
-    assert data[4] == VERSION == 1
-    assert data[5] == Kind.U == 2
+    assert data[4] == VERSION == 2
+    assert data[5] == Kind.ETA == 1
     assert struct.unpack_from("<H", data, 6) == (0,)
     assert struct.unpack_from("<II", data, 8) == (3, 3)
     assert struct.unpack_from("<Q", data, 16) == (258,)
     assert data[24:32] == run_tag(RUN)
     assert struct.unpack_from("<I", data, 32) == (16,)
     assert data[36:52] == vals.astype("<f8").tobytes()
-    import hashlib
-    import hmac
-
-    key = hmac.new(SECRET, b"bipform/v1/" + RUN.encode(), hashlib.sha256).digest()
-    assert key == run_key(SECRET, RUN)
-    assert data[52:] == hmac.new(key, data[:52], hashlib.sha256).digest()
+    for n, i in enumerate((1, 5)):
+        entry = data[52 + 36 * n : 52 + 36 * (n + 1)]
+        assert struct.unpack_from("<I", entry) == (i,)
+        key = wire.hkdf_sha256(SECRET, f"bipform/v2/{RUN}/link/3->{i}".encode())
+        assert entry[4:] == hmac.new(key, data[:52], hashlib.sha256).digest()
     assert run_tag(RUN) == hashlib.sha256(RUN.encode()).digest()[:8]
 
 
@@ -112,7 +127,7 @@ def test_round_trip_json(pair) -> None:
 # -- every rejection reason -------------------------------------------------------------------
 def test_bad_mac_wrong_secret(pair) -> None:
     _, v = pair
-    forged = Signer(b"x" * 32, RUN)
+    forged = Signer(ring(b"x" * 32), RUN)
     assert check(v, eta(forged, 0)) is None
     assert v.rejected == {"bad_mac": 1}
 
@@ -121,7 +136,7 @@ def test_tamper_any_single_byte_is_rejected(pair) -> None:
     s, _ = pair
     data = eta(s, 3)
     for pos in range(len(data)):
-        v = Verifier(SECRET, RUN)
+        v = Verifier(ring(), RUN, me=2)
         bad = bytearray(data)
         bad[pos] ^= 0x01
         assert check(v, bytes(bad)) is None, pos
@@ -129,7 +144,7 @@ def test_tamper_any_single_byte_is_rejected(pair) -> None:
 
     # the reason names the field that changed
     def reason(pos: int) -> str:
-        v = Verifier(SECRET, RUN)
+        v = Verifier(ring(), RUN, me=2)
         bad = bytearray(data)
         bad[pos] ^= 0x01
         check(v, bytes(bad))
@@ -146,19 +161,19 @@ def test_tamper_any_single_byte_is_rejected(pair) -> None:
 
 def test_foreign_run(pair) -> None:
     _, v = pair
-    other = Signer(SECRET, "run-2")
+    other = Signer(ring(run="run-2"), "run-2")
     assert check(v, eta(other, 0)) is None
     assert v.rejected == {"foreign_run": 1}
 
 
 def test_wrong_version_counted_and_strict(pair) -> None:
     s, v = pair
-    data = s.encode(Kind.JOIN, 2, 2, 0, b"{}", version=2)
+    data = s.encode(Kind.JOIN, 2, 2, 0, b"{}", version=1)
     assert v.verify(data, kinds=Kind.JOIN, sender=2, subject=2) is None
     assert v.rejected == {"version": 1}
-    with pytest.raises(ProtocolError, match=r"agent 7 speaks .* version 2; this agent 2 .* 1"):
+    with pytest.raises(ProtocolError, match=r"agent 7 speaks .* version 1; this agent 2 .* 2"):
         v.verify(data, kinds=Kind.JOIN, strict_version="agent 7")
-    assert peek_version(data) == 2 and peek_version(b"nope") is None
+    assert peek_version(data) == 1 and peek_version(b"nope") is None
     with pytest.raises(ProtocolError, match="orchestrator speaks bipform wire protocol version 2"):
         check_version(data, peer="orchestrator", me="agent 3")
     check_version(eta(s, 0), peer="orchestrator", me="agent 3")  # same version: fine
@@ -256,7 +271,7 @@ def step_path(request, monkeypatch) -> str:
 def test_native_step_path_is_built() -> None:
     """The install builds agents/peer/_wirefast.c (setup.py): the runs and the tests use it."""
     assert wire.NATIVE and wire._NATIVE is not None
-    assert Signer(SECRET, RUN).float_stream(Kind.ETA, 1, 1, 4)._seal is not None
+    assert Signer(ring(), RUN).float_stream(Kind.ETA, 1, 1, 4)._seal is not None
 
 
 @pytest.mark.skipif(wire._NATIVE is None, reason="agents/peer/_wirefast.c is not built here")
@@ -276,7 +291,7 @@ def test_native_hmac_equals_hmac_sha256() -> None:
 def test_native_sealer_hands_unusual_input_to_python() -> None:
     """Sealer.seal answers None (the Python path builds the message or raises) for what it
     does not take: other dtypes, strided arrays, the wrong count, k outside u64."""
-    s = Signer(SECRET, RUN)
+    s = Signer(ring(), RUN)
     enc = s.float_stream(Kind.ETA, 1, 1, 4)
     seal = enc._seal
     x = np.array([1.0, -0.0, 2.5, 1e-310])
@@ -295,7 +310,7 @@ def test_native_sealer_hands_unusual_input_to_python() -> None:
 
 
 def test_float_encoder_bytes_equal_signer_floats(step_path) -> None:
-    s = Signer(SECRET, RUN)
+    s = Signer(ring(), RUN)
     rng = np.random.default_rng(3)
     enc = s.float_stream(Kind.U, 4, 4, 2 + 4 + 3)
     for k in (0, 1, 2**40 + 7):
@@ -318,9 +333,9 @@ def _mutations(signer: Signer) -> list[bytes]:
     out += [eta(signer, 8, (1.0, 2.0)), eta(signer, 8, sender=2)]
     out += [
         signer.floats(Kind.U, 1, 1, 8, np.zeros(4)),
-        Signer(b"y" * 32, RUN).floats(Kind.ETA, 1, 1, 8, np.zeros(4)),
+        Signer(ring(b"y" * 32), RUN).floats(Kind.ETA, 1, 1, 8, np.zeros(4)),
     ]
-    out += [Signer(SECRET, "run-2").floats(Kind.ETA, 1, 1, 8, np.zeros(4))]
+    out += [Signer(ring(run="run-2"), "run-2").floats(Kind.ETA, 1, 1, 8, np.zeros(4))]
     out += [good[:-1], good + b"x", b"", good[:40]]
     for pos in (0, 4, 5, 6, 8, 12, 16, 24, 32, 36, 60, len(good) - 1):
         bad = bytearray(eta(signer, 10))
@@ -333,8 +348,8 @@ def _mutations(signer: Signer) -> list[bytes]:
 @pytest.mark.parametrize("window", [(None, None), (5, 7), (6, 6), (0, 100)])
 def test_float_stream_verdicts_equal_verifier(window, step_path) -> None:
     """FloatStream takes shortcuts; its verdicts, values and counts must be verify()'s."""
-    signer = Signer(SECRET, RUN)
-    slow, fast = Verifier(SECRET, RUN), Verifier(SECRET, RUN)
+    signer = Signer(ring(), RUN)
+    slow, fast = Verifier(ring(), RUN, me=2), Verifier(ring(), RUN, me=2)
     stream = fast.float_stream(Kind.ETA, 1, 1, 4)
     assert (stream._check is not None) == (step_path == "native")
     lo, hi = window
@@ -357,7 +372,7 @@ def test_float_stream_verdicts_equal_verifier(window, step_path) -> None:
 
 def test_float_stream_other_sizes_take_verify(step_path) -> None:
     """A stream whose size depends on k (law 50's MEAS: empty at k = 0) defers to verify."""
-    s, v = Signer(SECRET, RUN), Verifier(SECRET, RUN)
+    s, v = Signer(ring(), RUN), Verifier(ring(), RUN, me=2)
     stream = v.float_stream(Kind.MEAS, 0, 3, 2, n_floats=lambda k: 0 if k == 0 else 2)
     k0, vals0 = stream.verify(s.floats(Kind.MEAS, 0, 3, 0), 0, 1)
     assert k0 == 0 and vals0.size == 0
@@ -375,7 +390,7 @@ def test_secret_from_hex() -> None:
     with pytest.raises(ValueError, match="hex"):
         secret_from_hex("zz" * 20)
     with pytest.raises(ValueError, match="at least 16 bytes"):
-        Signer(b"short", RUN)
+        RunKeyRing(b"short", RUN)
 
 
 def test_keys() -> None:
