@@ -174,7 +174,7 @@ def test_wrong_version_counted_and_strict(pair) -> None:
     with pytest.raises(ProtocolError, match=r"agent 7 speaks .* version 1; this agent 2 .* 2"):
         v.verify(data, kinds=Kind.JOIN, strict_version="agent 7")
     assert peek_version(data) == 1 and peek_version(b"nope") is None
-    with pytest.raises(ProtocolError, match="orchestrator speaks bipform wire protocol version 2"):
+    with pytest.raises(ProtocolError, match="orchestrator speaks bipform wire protocol version 1"):
         check_version(data, peer="orchestrator", me="agent 3")
     check_version(eta(s, 0), peer="orchestrator", me="agent 3")  # same version: fine
 

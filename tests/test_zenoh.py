@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from bipform.agents.peer.keyring import ProcessKey, process_secret
 from bipform.agents.control.design import design
 from bipform.agents.control.laws import agent_configs
 from bipform.agents.peer.keys import RunKeys
@@ -204,8 +205,13 @@ def test_external_agents_any_order_before_and_after_the_orchestrator(tmp_path):
     ref = reference(scenario, dsg, 60)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     key_file = tmp_path / "run.key"
-    key_file.write_text(SECRET.hex())
     run = "external-1"
+    # the key of process "agents/5,6" (what the orchestrator writes; derived from the run
+    # secret, so agent 6 can start before the orchestrator exists)
+    early_key = tmp_path / "early.key"
+    early_key.write_text(
+        ProcessKey(run, "agents/5,6", process_secret(SECRET, run, "agents/5,6")).to_text()
+    )
     logs = []
 
     def launch(argv):
@@ -224,7 +230,7 @@ def test_external_agents_any_order_before_and_after_the_orchestrator(tmp_path):
             "--connect",
             endpoint,
             "--key-file",
-            str(key_file),
+            str(early_key),
         ]
     )
     commands: list[str] = []
@@ -274,7 +280,8 @@ def test_external_agents_any_order_before_and_after_the_orchestrator(tmp_path):
     assert len(commands) == 3
     for line in commands:
         assert f"--run {run}" in line and f"--connect {endpoint}" in line
-        assert f"--key-file {key_file}" in line
+        assert f"--key-file {tmp_path / 'run.agents-'}" in line  # one key file per process
+        assert SECRET.hex() not in (tmp_path / line.rsplit(" ", 1)[-1]).read_text()
     assert codes == [0] * len(procs)
     text = "".join((log.seek(0), log.read())[1] for log in logs)
     assert "run stopped by the orchestrator" in text
