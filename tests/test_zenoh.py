@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bipform.agents.peer.keyring import ProcessKey, process_secret
+from bipform.agents.peer.keyring import JoinKeyRing, ProcessKey, RunKeyRing, process_secret
 from bipform.agents.control.design import design
 from bipform.agents.control.laws import agent_configs
 from bipform.agents.peer.keys import RunKeys
@@ -113,11 +113,16 @@ def wait_until(pred, timeout, what):
         time.sleep(0.02)
 
 
-def agent_env(secret: bytes | None = None) -> dict[str, str]:
+def agent_env(
+    secret: bytes | None = None, run: str = "r1", process: str = "agents/1"
+) -> dict[str, str]:
+    """The environment of an agent process; with ``secret``: the key of process ``process``
+    of run ``run`` derived from that run secret (the key file's text) in $BIPFORM_SECRET."""
     env = dict(os.environ)
     env.pop("BIPFORM_SECRET", None)
     if secret is not None:
-        env["BIPFORM_SECRET"] = secret.hex()
+        key = ProcessKey(run, process, process_secret(secret, run, process))
+        env["BIPFORM_SECRET"] = key.to_text()
     return env
 
 
@@ -335,9 +340,10 @@ def test_forged_and_replayed_messages_change_nothing_and_are_counted():
         )
 
     def forge(k: int) -> None:
-        wrong = Signer(b"not the run secret!!", run)
-        right = Signer(SECRET, run)
-        other = Signer(SECRET, "another-run")
+        out = {4: (1, 5, 6), 5: (1, 5, 6), 0: (1, 4)}
+        wrong = Signer(RunKeyRing(b"not the run secret!!", run, out=out), run)
+        right = Signer(RunKeyRing(SECRET, run, out=out), run)  # every key of the run
+        other = Signer(RunKeyRing(SECRET, "another-run", out=out), "another-run")
         now = k + 1
         eta = np.full(4, 1e3)
         for n in range(3):  # wrong secret: bad_mac at agents 1, 5, 6 (in-links from 4)
@@ -345,7 +351,8 @@ def test_forged_and_replayed_messages_change_nothing_and_are_counted():
         pubs[keys.eta(0)].put(wrong.floats(Kind.ETA, 0, 0, now, eta))  # r: agents 1, 4
         pubs[keys.u(3)].put(wrong.floats(Kind.U, 3, 3, now, np.zeros(8)))  # orchestrator
         pubs[keys.meas(2)].put(wrong.floats(Kind.MEAS, 0, 2, now, np.zeros(4)))  # agent 2
-        # the right secret but the wrong sender for the key, another run, NaN
+        # the right secret but the wrong sender for the key (agents 1, 5, 6 hold no key of a
+        # link 5 -> them: bad_mac), another run, NaN
         pubs[keys.eta(4)].put(right.floats(Kind.ETA, 5, 5, now, eta))
         pubs[keys.eta(4)].put(other.floats(Kind.ETA, 4, 4, now, eta))
         pubs[keys.eta(4)].put(right.floats(Kind.ETA, 4, 4, now, np.array([0, np.nan, 0, 0])))
@@ -368,8 +375,8 @@ def test_forged_and_replayed_messages_change_nothing_and_are_counted():
         return agents[str(i)]["rejected"].get(reason, 0)
 
     for i in (1, 5, 6):
-        assert rej(i, "bad_mac") == 3 + (1 if i == 1 else 0), agents[str(i)]
-        assert rej(i, "wrong_sender") == 1
+        assert rej(i, "bad_mac") == 4 + (1 if i == 1 else 0), agents[str(i)]
+        assert rej(i, "wrong_sender") == 0
         assert rej(i, "foreign_run") == 1
         assert rej(i, "malformed") == 1
     assert rej(4, "bad_mac") == 1  # the forged r
@@ -377,8 +384,8 @@ def test_forged_and_replayed_messages_change_nothing_and_are_counted():
     for i in (2, 3):
         assert rej(i, "stale") + rej(i, "duplicate") == 1
     assert stats["orchestrator"]["rejected"] == {"bad_mac": 1}
-    assert stats["rejected"]["bad_mac"] == 3 * 3 + 2 + 1 + 1
-    assert stats["rejected"]["wrong_sender"] == 3
+    assert stats["rejected"]["bad_mac"] == 3 * 3 + 3 + 2 + 1 + 1
+    assert stats["rejected"].get("wrong_sender", 0) == 0
     assert stats["rejected"]["foreign_run"] == 3
     assert stats["rejected"]["malformed"] == 3
     assert all(p.poll() == 0 for p in tr.processes)
@@ -447,7 +454,8 @@ def test_peer_of_another_protocol_version_is_refused_naming_both_versions():
         wait_until(lambda: tr.endpoints, 10, "the orchestrator's endpoint")
         s = zenoh.open(peer_config(tr.endpoints))
         try:
-            join = Signer(SECRET, run).encode(Kind.JOIN, 1, 1, 0, b"{}", version=2)
+            ring = JoinKeyRing(b"k" * 32)  # a version-1 peer cannot be authenticated anyway
+            join = Signer(ring, run).encode(Kind.JOIN, 1, 1, 0, b"{}", version=1, to=[0])
             deadline = time.monotonic() + 10
             while not errors and time.monotonic() < deadline:
                 for reply in s.get(RunKeys(run).config(1), payload=join, timeout=2.0):
@@ -461,14 +469,14 @@ def test_peer_of_another_protocol_version_is_refused_naming_both_versions():
     try:
         with pytest.raises(
             ProtocolError,
-            match="agent 1 speaks bipform wire protocol version 2; "
-            "this orchestrator speaks version 1",
+            match="agent 1 speaks bipform wire protocol version 1; "
+            "this orchestrator speaks version 2",
         ):
             tr.start(RunSetup(run, agent_configs(scenario, dsg), secret=SECRET))
     finally:
         tr.close()
         th.join(15)
-    assert errors and "version 2" in errors[0] and "version 1" in errors[0]
+    assert errors and "version 1" in errors[0] and "version 2" in errors[0]
 
 
 @pytest.mark.zenoh
@@ -479,11 +487,21 @@ def test_agent_with_the_wrong_secret_is_refused(tmp_path):
         agents="external", listen=[endpoint], on_command=lambda line: None, join_timeout=3.0
     )
     proc = subprocess.Popen(
-        [*PEER_MAIN, "--run", "secret-1", "--agent", "2", "--connect", endpoint],
+        [
+            *PEER_MAIN,
+            "--run",
+            "secret-1",
+            "--agent",
+            "2",
+            "--connect",
+            endpoint,
+            "--join-timeout",
+            "4",
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
-        env=agent_env(b"\x01" * 32),
+        env=agent_env(b"\x01" * 32, "secret-1", "agents/2"),
     )
     try:
         with pytest.raises(TransportTimeout, match="agent 1 never asked"):
@@ -492,12 +510,14 @@ def test_agent_with_the_wrong_secret_is_refused(tmp_path):
     finally:
         tr.close()
         reap([proc])
+    # the orchestrator's refusal is signed with the real key of process agents/2, which this
+    # agent does not hold: it cannot tell it from a forgery, so it asks until its join timeout
     assert proc.returncode == 1
-    assert (
-        "error: agent 2: orchestrator refused to configure it: join of agent 2 rejected "
-        "(bad_mac)" in out
-    )
-    assert tr.stats()["orchestrator"]["rejected"] == {"bad_mac": 1}
+    assert "error: agent 2: no authentic configuration" in out, out
+    assert "configuration reply rejected (bad_mac)" in out
+    assert "is the key file this run's" in out
+    rejected = tr.stats()["orchestrator"]["rejected"]
+    assert set(rejected) == {"bad_mac"} and rejected["bad_mac"] >= 1
 
 
 @pytest.mark.zenoh
@@ -520,8 +540,9 @@ def test_controller_failure_in_a_peer_names_agent_and_step(monkeypatch):
 
     def host() -> None:
         wait_until(lambda: tr.endpoints, 10, "the orchestrator's endpoint")
+        key = ProcessKey(run, "agents/1,2,3,4,5,6", process_secret(SECRET, run, "agents/1,2,3,4,5,6"))
         proc = runtime.PeerProcess(
-            run, range(1, 7), SECRET, config=peer_config(tr.endpoints), log=lines.append
+            run, range(1, 7), key, config=peer_config(tr.endpoints), log=lines.append
         )
         try:
             proc.run()
@@ -639,7 +660,7 @@ def test_agent_stops_promptly_on_signal(sig, code):
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
-        env=agent_env(SECRET),
+        env=agent_env(SECRET, "sig-1"),
     )
     try:
         # a bounded poll until the session is up (the peer listens on a loopback port)
@@ -767,7 +788,7 @@ def _agent(args, env=None):
 
 def test_agent_usage_errors_exit_2(tmp_path):
     r = _agent(["--run", "r1", "--agent", "1", "--connect", "tcp/127.0.0.1:1"])
-    assert r.returncode == 2 and "no run secret" in r.stderr
+    assert r.returncode == 2 and "no key" in r.stderr
     r = _agent(["--run", "bad/run", "--agent", "1", "-e", "tcp/127.0.0.1:1"], agent_env(SECRET))
     assert r.returncode == 2 and "run id" in r.stderr
     r = _agent(["--run", "r1", "--agent", "0", "-e", "tcp/127.0.0.1:1"], agent_env(SECRET))
@@ -780,6 +801,11 @@ def test_agent_usage_errors_exit_2(tmp_path):
     bad_key.write_text("xyz")
     r = _agent(["--run", "r1", "--agent", "1", "-e", "tcp/127.0.0.1:1", "--key-file", str(bad_key)])
     assert r.returncode == 2 and "--key-file" in r.stderr
+    bad_key.write_text(SECRET.hex())  # a version-1 key file: refused by name
+    r = _agent(["--run", "r1", "--agent", "1", "-e", "tcp/127.0.0.1:1", "--key-file", str(bad_key)])
+    assert r.returncode == 2 and "version 1" in r.stderr
+    r = _agent(["--run", "r1", "--agent", "2", "-e", "tcp/127.0.0.1:1"], agent_env(SECRET))
+    assert r.returncode == 2 and "cannot host agents 2" in r.stderr
     r = _agent(
         [
             "--run",

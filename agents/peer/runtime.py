@@ -735,7 +735,9 @@ class PeerProcess:
                 if forged:
                     detail = (
                         f"; {len(forged)} forged or unauthenticated replies rejected "
-                        f"(someone else answers the configuration query; last: {forged[-1]})"
+                        f"(someone else answers the configuration query, or this process's "
+                        f"key is not the orchestrator's: is the key file this run's? "
+                        f"last: {forged[-1]})"
                     )
                 raise PeerError(
                     f"agent {i}: no authentic configuration from {self.keys.config(i)} within "
