@@ -4,8 +4,8 @@
   hashlib, hmac, struct, json, numpy) joins the paper's example in place of one of bipform's
   agents: every channel of the resulting MCAP log equals the all-bipform run's (made by
   ``bipform run``) bit for bit, law (16) and law (50);
-- the same agent speaking protocol version 2 is refused, and both the orchestrator and the
-  agent name versions 1 and 2; an orchestrator of version 2 is refused by either agent;
+- the same agent speaking protocol version 1 is refused, and both the orchestrator and the
+  agent name versions 1 and 2; an orchestrator of version 1 is refused by either agent;
 - ``tests/conformance/log_reader.py`` (written from ``specs/log.md`` only; mcap, json) gives
   the arrays of bipform's ``read_log``, and the logs follow log.md's schemas and time rules.
 
@@ -45,6 +45,13 @@ LAWS = {"state": "paper_example.toml", "output": "paper_example_output.toml"}
 
 
 # -- helpers ----------------------------------------------------------------------------------
+def process_key(run: str, process: str) -> str:
+    """The key file text of ``process`` (what the orchestrator of SECRET would write)."""
+    from bipform.agents.peer.keyring import ProcessKey, process_secret
+
+    return ProcessKey(run, process, process_secret(SECRET, run, process)).to_text()
+
+
 def child_env() -> dict[str, str]:
     env = dict(os.environ)
     env.pop("BIPFORM_SECRET", None)  # the key file is the only way in
@@ -182,7 +189,7 @@ def test_minimal_agent_in_place_of_a_bipform_agent_gives_the_same_log(
 
 # -- versions ---------------------------------------------------------------------------------
 @pytest.mark.zenoh
-def test_minimal_agent_speaking_version_2_is_refused_naming_both_versions(tmp_path):
+def test_minimal_agent_speaking_version_1_is_refused_naming_both_versions(tmp_path):
     from bipform.agents.control.design import design
     from bipform.agents.control.laws import agent_configs
     from bipform.orchestrator.spec import load_scenario
@@ -193,10 +200,10 @@ def test_minimal_agent_speaking_version_2_is_refused_naming_both_versions(tmp_pa
     run_id = "conformance-version"
     endpoint = free_endpoint()
     key_file = tmp_path / "run.key"
-    key_file.write_text(SECRET.hex())
+    key_file.write_text(process_key(run_id, "agents/2"))
     agent = subprocess.Popen(
         [sys.executable, str(MINIMAL), "--run", run_id, "--agent", "2", "--connect", endpoint]
-        + ["--key-file", str(key_file), "--protocol-version", "2", "--join-timeout", "10"],
+        + ["--key-file", str(key_file), "--protocol-version", "1", "--join-timeout", "8"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -219,32 +226,36 @@ def test_minimal_agent_speaking_version_2_is_refused_naming_both_versions(tmp_pa
         out, _ = agent.communicate(timeout=20)
     orchestrator_says = str(info.value)
     assert orchestrator_says.startswith(
-        "agent 2 speaks bipform wire protocol version 2; this orchestrator speaks version 1"
+        "agent 2 speaks bipform wire protocol version 1; this orchestrator speaks version 2"
     ), orchestrator_says
     assert "agent 2 was refused" in orchestrator_says
+    # the refusal is plain text (a peer of another version cannot be authenticated): the
+    # agent counts it as unauthenticated, asks until its join timeout, then names it
     assert agent.returncode == 1, out
-    assert "refused" in out and "version 2" in out and "version 1" in out, out
+    assert "unauthenticated refusal: agent 2 speaks bipform wire protocol version 1" in out, out
+    assert "this orchestrator speaks version 2" in out, out
 
 
 @pytest.mark.zenoh
 @pytest.mark.parametrize("which", ["bipform", "minimal"])
-def test_an_orchestrator_of_version_2_is_refused_by_either_agent(which, tmp_path):
+def test_an_orchestrator_of_version_1_is_refused_by_either_agent(which, tmp_path):
     """protocol.md 15: an agent refuses a CONFIG of another version, naming both."""
     import zenoh
 
-    run_id = "conformance-v2-orchestrator"
+    run_id = "conformance-v1-orchestrator"
     endpoint = free_endpoint()
     key_file = tmp_path / "run.key"
-    key_file.write_text(SECRET.hex())
+    key_file.write_text(process_key(run_id, "agents/1"))
     conf = zenoh.Config()
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    v2 = minimal_agent.Wire(SECRET, run_id, 2)
+    v1 = minimal_agent.Wire({"join": b"k" * 32}, run_id, 1)  # the version byte is what counts
     asked: list[str] = []
 
     def on_query(query) -> None:
         asked.append(str(query.key_expr))
-        query.reply(query.key_expr, v2.json(minimal_agent.CONFIG, 0, 1, 0, {"protocol": 2}))
+        reply = v1.json(minimal_agent.CONFIG, 0, 1, 0, {"protocol": 1}, [1])
+        query.reply(query.key_expr, reply)
         query.drop()
 
     head = list(PEER_MAIN) if which == "bipform" else [sys.executable, str(MINIMAL)]
@@ -264,7 +275,7 @@ def test_an_orchestrator_of_version_2_is_refused_by_either_agent(which, tmp_path
     assert asked, "the agent never asked for its configuration"
     assert done.returncode == 1, done.stdout + done.stderr
     assert (
-        "orchestrator speaks bipform wire protocol version 2; this agent 1 speaks version 1"
+        "orchestrator speaks bipform wire protocol version 1; this agent 1 speaks version 2"
         in done.stderr
     )
 

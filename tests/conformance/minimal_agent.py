@@ -1,14 +1,15 @@
 """A minimal bipform agent, written from ``specs/protocol.md`` alone.
 
-It imports nothing from bipform: only zenoh, hashlib, hmac, struct, json and numpy (for the
-matrix arithmetic of protocol.md section 11). One agent per process. It accepts the flags of
+It imports nothing from bipform: only zenoh, hashlib, hmac, struct, json, numpy (for the
+matrix arithmetic of protocol.md section 11) and cryptography (ChaCha20-Poly1305 of the sealed
+keys, section 7.2). One agent per process. It accepts the flags of
 ``bipform agent`` (protocol.md section 17), so it can run in place of one:
 
     python tests/conformance/minimal_agent.py --run RUN --agent 3 --connect tcp/HOST:PORT \
         --key-file run.key
 
-``--protocol-version V`` makes it speak version V (byte 4 of every message it sends, and the
-only version it accepts): the version-refusal test uses 2.
+``--protocol-version V`` makes it put V in byte 4 of every message it sends (and accept only
+V): the version-refusal test uses 1.
 
 Exit status (section 17): 0 the run ended normally, 1 error, 2 usage, 128 + signal.
 """
@@ -29,21 +30,28 @@ import time
 
 import numpy as np
 import zenoh
+from cryptography.exceptions import InvalidTag
+from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
 
 # -- section 5: layout --------------------------------------------------------------------------
 MAGIC = b"BIPF"
-VERSION = 1
+VERSION = 2
 HEADER = struct.Struct("<4sBBHIIQ8sI")  # magic, version, kind, flags, sender, subject, k, tag, L
+U32 = struct.Struct("<I")
 TAG_SIZE = 32
-MIN_SIZE = HEADER.size + TAG_SIZE  # 68
+ENTRY_SIZE = 4 + TAG_SIZE  # receiver, HMAC-SHA256
+MIN_SIZE = HEADER.size + ENTRY_SIZE  # 72
 FLAG_REPEAT = 0x0001
 
 # -- section 6: kinds ---------------------------------------------------------------------------
 ETA, U, MEAS, JOIN, CONFIG, READY, CONTROL, STATS, ERROR = range(1, 10)
+BEAT = 20
 FLOAT_KINDS = (ETA, U, MEAS)
 
 # -- section 14: defaults -----------------------------------------------------------------------
 HELLO_PERIOD = 0.05
+BEAT_PERIOD = 0.1
+ALIVE_TIMEOUT = 2.0
 GET_TIMEOUT = 5.0
 GET_RETRY = 0.05
 LINGER = 5.0
@@ -53,49 +61,79 @@ class Refused(Exception):
     """The agent cannot take part (exit status 1, the message on stderr)."""
 
 
-# -- section 4: secret, MAC key, run tag ---------------------------------------------------------
-def run_key(secret: bytes, run: str) -> bytes:
-    return hmac.new(secret, b"bipform/v1/" + run.encode("ascii"), hashlib.sha256).digest()
+# -- section 4: secrets, keys, run tag -----------------------------------------------------------
+def hkdf(ikm: bytes, label: bytes) -> bytes:
+    """HKDF-SHA256 (RFC 5869), salt b"bipform", 32 bytes: one expand block."""
+    prk = hmac.new(b"bipform", ikm, hashlib.sha256).digest()
+    return hmac.new(prk, label + b"\x01", hashlib.sha256).digest()
+
+
+def label(run: str, what: str) -> bytes:
+    return f"bipform/v2/{run}/{what}".encode("ascii")
 
 
 def run_tag(run: str) -> bytes:
     return hashlib.sha256(run.encode("ascii")).digest()[:8]
 
 
-def read_secret(key_file: str | None) -> bytes:
+def read_key(key_file: str | None) -> dict:
+    """The key file (JSON): run, process label, the process secret P."""
     if key_file is not None:
-        with open(key_file, encoding="ascii") as f:
+        with open(key_file, encoding="utf-8") as f:
             text = f.read()
     else:
         text = os.environ.get("BIPFORM_SECRET", "")
-    secret = bytes.fromhex("".join(text.split()))
+    try:
+        obj = json.loads(text)
+    except ValueError:
+        raise ValueError("the key file is not a bipform key file (JSON)") from None
+    if not isinstance(obj, dict) or obj.get("bipform_key") != 2:
+        raise ValueError('the key file must be {"bipform_key": 2, ...}')
+    secret = bytes.fromhex(obj["secret"])
     if len(secret) < 16:
-        raise ValueError("the run secret must be at least 16 bytes (hex)")
-    return secret
+        raise ValueError("the process secret must be at least 16 bytes")
+    return {"run": obj["run"], "process": obj["process"], "secret": secret}
+
+
+def channel(kind: int, sender: int, subject: int, receiver: int) -> str:
+    """The channel whose key signs a message for ``receiver`` (section 5)."""
+    if kind == ETA:
+        return f"link/{sender}->{receiver}"
+    if kind in (JOIN, CONFIG):
+        return "join"
+    if kind == MEAS:
+        return f"orch/{subject}"
+    if kind == CONTROL:
+        return f"orch/{receiver}"
+    return f"orch/{sender}"  # U, READY, STATS, ERROR, BEAT
 
 
 class Wire:
-    """Builds signed messages (section 5)."""
+    """Builds signed messages (section 5): one MAC entry per receiver."""
 
-    def __init__(self, secret: bytes, run: str, version: int) -> None:
-        self.key = run_key(secret, run)
+    def __init__(self, keys: dict[str, bytes], run: str, version: int) -> None:
+        self.keys = keys  # channel -> key
         self.tag = run_tag(run)
         self.version = version
 
-    def encode(self, kind, sender, subject, k, payload=b"", flags=0) -> bytes:
+    def encode(self, kind, sender, subject, k, payload, receivers, flags=0) -> bytes:
         header = HEADER.pack(
             MAGIC, self.version, kind, flags, sender, subject, k, self.tag, len(payload)
         )
         body = header + payload
-        return body + hmac.new(self.key, body, hashlib.sha256).digest()
+        out = [body]
+        for r in sorted(receivers):
+            key = self.keys[channel(kind, sender, subject, r)]
+            out.append(U32.pack(r) + hmac.new(key, body, hashlib.sha256).digest())
+        return b"".join(out)
 
-    def floats(self, kind, sender, subject, k, *arrays, flags=0) -> bytes:
+    def floats(self, kind, sender, subject, k, *arrays, receivers, flags=0) -> bytes:
         payload = b"".join(np.asarray(a, dtype="<f8").tobytes() for a in arrays)
-        return self.encode(kind, sender, subject, k, payload, flags)
+        return self.encode(kind, sender, subject, k, payload, receivers, flags)
 
-    def json(self, kind, sender, subject, k, obj, flags=0) -> bytes:
+    def json(self, kind, sender, subject, k, obj, receivers, flags=0) -> bytes:
         payload = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
-        return self.encode(kind, sender, subject, k, payload, flags)
+        return self.encode(kind, sender, subject, k, payload, receivers, flags)
 
 
 def _no_constant(name: str):
@@ -103,10 +141,12 @@ def _no_constant(name: str):
 
 
 class Verifier:
-    """The checks of section 8.1, in order, with streams (8.2), REPEAT (8.3) and counts (8.4)."""
+    """The checks of section 8.1, in order, with streams (8.2), REPEAT (8.3) and counts (8.4),
+    as receiver ``me`` holding ``keys``."""
 
-    def __init__(self, secret: bytes, run: str, version: int) -> None:
-        self.key = run_key(secret, run)
+    def __init__(self, keys: dict[str, bytes], run: str, version: int, me: int) -> None:
+        self.keys = keys
+        self.me = me
         self.tag = run_tag(run)
         self.version = version
         self.last: dict[tuple[int, int, int], int] = {}
@@ -124,18 +164,28 @@ class Verifier:
     def verify(self, data, kinds, sender, subject, min_k=None, max_k=None, n_floats=None):
         """(kind, k, flags, values or obj) of an accepted message, else None."""
         n = len(data)
-        if n < MIN_SIZE or data[:4] != MAGIC:  # 1
+        if n < 6 or data[:4] != MAGIC:  # 1
             return self._reject("malformed")
         if data[4] != self.version:  # 2
             return self._reject("version")
+        if n < MIN_SIZE:  # 3
+            return self._reject("malformed")
         _, _, kind, flags, snd, sub, k, tag, length = HEADER.unpack_from(data)
-        if length != n - MIN_SIZE:  # 3
+        end = HEADER.size + length
+        if end > n - ENTRY_SIZE or (n - end) % ENTRY_SIZE:  # 3
             return self._reject("malformed")
         if tag != self.tag:  # 4
             return self._reject("foreign_run")
-        end = n - TAG_SIZE
-        mac = hmac.new(self.key, data[:end], hashlib.sha256).digest()
-        if not hmac.compare_digest(mac, data[end:]):  # 5
+        mine = None  # 5
+        for at in range(end, n, ENTRY_SIZE):
+            if U32.unpack_from(data, at)[0] == self.me:
+                mine = data[at + 4 : at + ENTRY_SIZE]
+                break
+        key = self.keys.get(channel(kind, snd, sub, self.me))
+        if mine is None or key is None:
+            return self._reject("bad_mac")
+        mac = hmac.new(key, data[:end], hashlib.sha256).digest()
+        if not hmac.compare_digest(mac, mine):
             return self._reject("bad_mac")
         if flags & ~FLAG_REPEAT:  # 6
             return self._reject("malformed")
@@ -240,17 +290,23 @@ class Controller:
 
 # -- sections 9, 10, 12: the peer -----------------------------------------------------------------
 class MinimalAgent:
-    def __init__(self, args: argparse.Namespace, secret: bytes) -> None:
+    def __init__(self, args: argparse.Namespace, key: dict) -> None:
         self.run = args.run
         self.i = args.agent
         self.version = args.protocol_version
         self.join_timeout = args.join_timeout
         self.quiet = args.quiet
         self.root = f"bipform/{self.run}"
-        self.wire = Wire(secret, self.run, self.version)
-        self.secret = secret
-        self.agent_v = Verifier(secret, self.run, self.version)  # ETA, MEAS
-        self.process_v = Verifier(secret, self.run, self.version)  # CONTROL
+        self.process = key["process"]
+        secret = key["secret"]
+        self.seal_key = hkdf(secret, label(self.run, "seal"))
+        self.join_keys = {"join": hkdf(secret, label(self.run, "join"))}
+        self.keys: dict[str, bytes] = {}  # the channel keys of the CONFIG (section 7.2)
+        self.out: list[int] = []  # the receivers of this agent's ETA
+        self.wire = Wire(self.keys, self.run, self.version)
+        self.agent_v = Verifier(self.keys, self.run, self.version, self.i)  # ETA, MEAS
+        self.process_v = Verifier(self.keys, self.run, self.version, self.i)  # CONTROL
+        self.orch_seen = time.monotonic()
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.keep: list = []
         self.ctl: Controller | None = None
@@ -326,7 +382,7 @@ class MinimalAgent:
         return self._loop(pub_eta, pub_u)
 
     def _fetch_config(self, s: zenoh.Session, deadline: float) -> dict:
-        join = self.wire.json(
+        join = Wire(self.join_keys, self.run, self.version).json(
             JOIN,
             self.i,
             self.i,
@@ -334,43 +390,76 @@ class MinimalAgent:
             {
                 "agent": self.i,
                 "agents": [self.i],
+                "process": self.process,
                 "pid": os.getpid(),
                 "host": socket.gethostname(),
                 "protocol": self.version,
             },
+            receivers=[0],
         )
         key = f"{self.root}/config/agent/{self.i}"
+        forged = 0
+        last = ""
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise Refused(
-                    f"agent {self.i}: no configuration from {key} within {self.join_timeout:g} s"
+                    f"agent {self.i}: no authentic configuration from {key} within "
+                    f"{self.join_timeout:g} s ({forged} forged or unauthenticated replies"
+                    + (f"; last: {last}" if last else "")
+                    + ")"
                 )
-            for reply in s.get(key, payload=join, timeout=min(left, GET_TIMEOUT)):
-                if reply.err is not None:
-                    text = reply.err.payload.to_bytes().decode("utf-8", "replace")
-                    raise Refused(f"agent {self.i}: orchestrator refused to configure it: {text}")
-                data = reply.ok.payload.to_bytes()
+            # section 9.2: every reply (consolidation off); only a verifying one counts
+            replies = s.get(
+                key,
+                payload=join,
+                timeout=min(left, GET_TIMEOUT),
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+            for reply in replies:
+                sample = reply.ok if reply.ok is not None else reply.err
+                data = sample.payload.to_bytes() if sample is not None else b""
                 if len(data) >= 6 and data[:4] == MAGIC and data[4] != self.version:
                     raise Refused(
                         f"orchestrator speaks bipform wire protocol version {data[4]}; this "
                         f"agent {self.i} speaks version {self.version}"
                     )
-                msg = Verifier(self.secret, self.run, self.version).verify(
+                msg = Verifier(self.join_keys, self.run, self.version, self.i).verify(
                     data, (CONFIG,), 0, self.i
                 )
                 if msg is None:
+                    forged += 1  # plain text, garbage or a MAC that fails: not the orchestrator
+                    if reply.err is not None:
+                        last = "unauthenticated refusal: " + data.decode("utf-8", "replace")
+                    continue
+                obj = msg[3]
+                if "error" in obj:
                     raise Refused(
-                        f"agent {self.i}: orchestrator refused to configure it: "
-                        "configuration reply rejected"
+                        f"agent {self.i}: orchestrator refused to configure it: {obj['error']}"
                     )
-                cfg = msg[3]["config"]
+                cfg = obj["config"]
                 if int(cfg["i"]) != self.i:
                     raise Refused(
                         f"agent {self.i}: orchestrator sent the configuration of agent {cfg['i']}"
                     )
+                self._open_keys(obj["keys"])
                 return cfg
-            time.sleep(GET_RETRY)  # no queryable yet: the orchestrator is coming up
+            time.sleep(GET_RETRY)  # no authentic reply yet: the orchestrator is coming up
+
+    def _open_keys(self, sealed: dict) -> None:
+        """Section 7.2: the channel keys, sealed with ChaCha20-Poly1305 under E."""
+        aead = ChaCha20Poly1305(self.seal_key)
+        try:
+            plain = aead.decrypt(
+                bytes.fromhex(sealed["nonce"]),
+                bytes.fromhex(sealed["box"]),
+                label(self.run, f"config/{self.i}"),
+            )
+        except InvalidTag:
+            raise Refused(f"agent {self.i}: the sealed keys do not open with this key") from None
+        obj = json.loads(plain.decode("utf-8"))
+        self.keys.update({c: bytes.fromhex(h) for c, h in obj["keys"].items()})
+        self.out[:] = sorted(obj["out"].get(str(self.i), []))
 
     def _loop(self, pub_eta, pub_u) -> int:
         ctl = self.ctl
@@ -380,7 +469,8 @@ class MinimalAgent:
         started = probed = ready_sent = u_sent = False
         meas: dict[int, np.ndarray | None] = {}
         etas: dict[int, dict[int, np.ndarray]] = {}
-        next_hello = time.monotonic()
+        next_hello = next_beat = time.monotonic()
+        beats = 0
 
         def maybe_ready() -> None:
             nonlocal ready_sent
@@ -389,7 +479,8 @@ class MinimalAgent:
             have = etas.get(0, {})
             if all(j in have for j in ctl.neighbours if j != 0):
                 flags = FLAG_REPEAT if ready_sent else 0
-                pub_u.put(w.json(READY, i, i, 0, {"agents": [i], "pid": os.getpid()}, flags))
+                obj = {"agents": [i], "pid": os.getpid()}
+                pub_u.put(w.json(READY, i, i, 0, obj, [0], flags))
                 ready_sent = True
 
         def advance() -> None:
@@ -401,7 +492,7 @@ class MinimalAgent:
                         return
                     u = self._guard(pub_u, ctl.control, k, meas.pop(k))
                     extra = [] if ctl.xhat is None else [ctl.xhat]
-                    pub_u.put(w.floats(U, i, i, k, u, ctl.eta, *extra))
+                    pub_u.put(w.floats(U, i, i, k, u, ctl.eta, *extra, receivers=[0]))
                     u_sent = True
                 have = etas.get(k, {})
                 if not all(j in have for j in ctl.neighbours):
@@ -409,19 +500,32 @@ class MinimalAgent:
                 eta = self._guard(pub_u, ctl.observe, k, have)
                 del etas[k]
                 u_sent = False
-                pub_eta.put(w.floats(ETA, i, i, k + 1, eta))
+                pub_eta.put(w.floats(ETA, i, i, k + 1, eta, receivers=self.out))
 
         while True:
+            now = time.monotonic()
+            if now >= self.orch_seen + ALIVE_TIMEOUT:  # section 12.1
+                raise Refused(
+                    f"orchestrator of run {self.run} silent for {ALIVE_TIMEOUT:g} s at step "
+                    f"{ctl.k}: no signed message (its liveliness token is someone else's)"
+                )
             if not started:
-                if time.monotonic() >= next_hello:
+                if now >= next_hello:
                     if ctl.k == 0:
-                        pub_eta.put(w.floats(ETA, i, i, 0, ctl.eta, flags=FLAG_REPEAT))
-                    next_hello = time.monotonic() + HELLO_PERIOD
-                ev = self._next(next_hello)
-                if ev is None:
-                    continue
+                        pub_eta.put(
+                            w.floats(ETA, i, i, 0, ctl.eta, receivers=self.out, flags=FLAG_REPEAT)
+                        )
+                    next_hello = now + HELLO_PERIOD
+                due = next_hello
             else:
-                ev = self._next(None)
+                if now >= next_beat:  # section 12.1
+                    beats += 1
+                    pub_u.put(w.json(BEAT, i, i, beats, {}, [0]))
+                    next_beat = now + BEAT_PERIOD
+                due = next_beat
+            ev = self._next(min(due, self.orch_seen + ALIVE_TIMEOUT))
+            if ev is None:
+                continue
             tag, slot, data = ev
             if tag == "eta":
                 k = ctl.k
@@ -436,12 +540,14 @@ class MinimalAgent:
                 msg = self.agent_v.verify(data, (MEAS,), 0, i, k, k + 1, ctl.n_meas)
                 if msg is not None:
                     started = True
+                    self.orch_seen = time.monotonic()
                     meas[msg[1]] = msg[3] if msg[3].size else None
                     advance()
             elif tag == "ctl":
                 msg = self.process_v.verify(data, (CONTROL,), 0, 0)
                 if msg is None:
                     continue
+                self.orch_seen = time.monotonic()
                 cmd = msg[3].get("cmd")
                 if cmd == "probe":
                     probed = True
@@ -454,7 +560,7 @@ class MinimalAgent:
                         "process": self.process_v.counts(),
                         "pid": os.getpid(),
                     }
-                    pub_u.put(w.json(STATS, i, i, msg[1], stats))
+                    pub_u.put(w.json(STATS, i, i, msg[1], stats, [0]))
                 elif cmd == "stop":
                     self.say(f"run stopped by the orchestrator after step {ctl.k}")
                     return 0
@@ -474,7 +580,8 @@ class MinimalAgent:
             return compute(k, arg)
         except Exception as exc:  # noqa: BLE001 - reported to the orchestrator, then exit 1
             text = f"{type(exc).__name__}: {exc}"
-            pub_u.put(self.wire.json(ERROR, self.i, self.i, k, {"error": text, "step": k}))
+            obj = {"error": text, "step": k}
+            pub_u.put(self.wire.json(ERROR, self.i, self.i, k, obj, [0]))
             end = time.monotonic() + LINGER
             while (ev := self._next(end)) is not None:
                 if (ev[0] == "alive" and ev[1] == 0) or ev[0] == "signal":
@@ -527,11 +634,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     try:
-        secret = read_secret(args.key_file)
-    except (OSError, ValueError) as exc:
+        key = read_key(args.key_file)
+    except (OSError, ValueError, KeyError) as exc:
         print(f"minimal_agent.py: error: {exc}", file=sys.stderr)
         return 2
-    agent = MinimalAgent(args, secret)
+    agent = MinimalAgent(args, key)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: agent.q.put(("signal", signum, b"")))
     try:
