@@ -688,10 +688,16 @@ def test_intruder_without_the_secret_forges_and_replays_an_earlier_run(work, fmu
     assert any("of run " + clean.run_id in w for w in whats)  # the earlier run's messages
 
 
-def test_malformed_payloads_are_rejected_with_a_reason(work, fmu_dir, clean):
-    """A peer holding the run's secret sends wrong lengths, NaN / inf, another run id,
-    another protocol version, wrong senders and kinds, far-future steps, bad framing; and
-    the clean run's messages moved onto this run's keys."""
+def test_insider_cannot_speak_for_others_and_its_malformed_messages_have_a_reason(
+    work, fmu_dir, clean
+):
+    """A peer holding agent 2's keys (protocol v2: what a compromised agent process has)
+    signs every message kind as someone else -- eta of the leader and of agents 1, 3-6, u,
+    READY, ERROR, STATS and BEAT of other agents, measurements of other plants, a CONTROL
+    abort -- and is rejected everywhere (bad_mac: it holds no key of those channels); with
+    its own keys it sends wrong lengths, NaN / inf, another run id, protocol version 1, the
+    wrong sender and kind, far-future steps, bad framing; and the clean run's messages
+    moved onto this run's keys."""
     o = run_harness(
         work,
         "malformed-insider",
@@ -709,9 +715,160 @@ def test_malformed_payloads_are_rejected_with_a_reason(work, fmu_dir, clean):
     _attacked(
         o,
         clean,
-        "malformed payloads (insider) + other run replayed",
-        {"malformed", "foreign_run", "version", "wrong_sender", "wrong_kind", "future"},
+        "insider (agent 2's keys): forged as others + malformed",
+        {"bad_mac", "malformed", "foreign_run", "version", "wrong_sender", "wrong_kind", "future"},
     )
+    forged = [p for p in o.result["puts"] if "forged by agent 2" in p["what"] or " forged" in p["what"]]
+    kinds = {p["what"].split("(")[0].split(" of ")[0] for p in forged}
+    assert len(forged) >= 20 and {"eta_0", "a CONTROL abort forged by agent 2"} <= kinds | {
+        p["what"] for p in forged
+    }, kinds
+    assert all(p["reason"] == "bad_mac" and not p.get("reasons") for p in forged)
+
+
+# -- attacks on the join and on liveliness (protocol v2, specs/protocol.md 9 and 12.1) --------
+def test_outsider_queryable_cannot_block_the_join(work, fmu_dir, clean):
+    """An outsider declares a queryable on config/agent/* before any agent starts and answers
+    every JOIN with garbage, a plain-text refusal and a CONFIG MACed with a wrong key. The
+    agents take every reply and use the one that verifies: the run is the clean run."""
+    o = run_harness(
+        work,
+        "outsider-queryable",
+        "--intruder",
+        "squatter",
+        run_id=f"faults-{TAG}-squat",
+        secret=SECRETS["out"],
+        fmu_dir=fmu_dir,
+    )
+    res = o.result
+    assert o.returncode == 0 and res is not None, o.describe()
+    queries = res["intruder"].get("squat_off", {}).get("queries", 0)
+    forged = sum(_log_stats(o.log).get("forged_replies", {}).values())
+    rep = verify_cli(o.log)
+    record(
+        "outsider config queryable (join)",
+        step=0,
+        detected=True,
+        detect_s=None,
+        bound_s=None,
+        end_s=None,
+        end_bound_s=None,
+        error=res["error"],
+        complete_up_to=rep["complete_up_to"],
+        expected_up_to=STEPS - 1,
+        log_intact=rep["ok"],
+        orphans=len(o.alive) + len(o.leftovers),
+        forged_sent=3 * queries,
+        forged_deliveries=forged,
+        forged_rejected=forged,
+        forged_accepted=0,
+        runs_ended_by_outsider=int(res["status"] != "ok"),
+    )
+    assert res["status"] == "ok" and res["completed"] == STEPS, res["error"]
+    assert queries >= 1, res["intruder"]  # the squatter was asked ...
+    assert forged >= 1, _log_stats(o.log)  # ... and its replies reached agents, counted
+    assert_same_signals(clean.log, o.log, STEPS)
+    assert rep["ok"], [(c["name"], c["detail"]) for c in rep["checks"] if c["status"] == "FAIL"]
+    assert all(rc == 0 for rc in res["returncodes"])
+    _no_orphans(o)
+
+
+ALIVE_TIMEOUT = 2.0  # s: PeerProcess / ZenohTransport default (specs/protocol.md 12.1)
+
+
+def test_fake_orchestrator_token_does_not_keep_agents_alive(work, fmu_dir):
+    """An outsider's alive/orchestrator token masks the real token's disappearance (Zenoh
+    reports a key gone only when every token on it is gone): the agents still leave, by the
+    missing signed beats, within the alive timeout."""
+    k = 60
+    o = run_harness(
+        work,
+        "fake-orchestrator-token",
+        "--intruder",
+        "tokens",
+        "--connect-at",
+        "20",
+        "--fault",
+        "kill-orchestrator",
+        "--at",
+        str(k),
+        "--victim",
+        "3",
+        fmu_dir=fmu_dir,
+    )
+    assert o.returncode == -signal.SIGKILL, o.describe()
+    assert o.fault is not None and o.fault["k"] == k
+    agents = [p for p in o.pids if p != o.started.get("intruder_pid")]
+    gone = o.t_gone - o.fault["t"]
+    bound = ALIVE_TIMEOUT + 3.0  # + the exit, on a loaded 2-core machine
+    record(
+        "orchestrator SIGKILL, fake orchestrator token",
+        step=k,
+        detected=not o.alive,
+        detect_s=gone,
+        bound_s=bound,
+        end_s=gone,
+        end_bound_s=bound,
+        error="(killed: agents exit on missing signed beats)",
+        complete_up_to=verify_cli(o.log)["complete_up_to"],
+        expected_up_to=o.fault["flushed"],
+        log_intact=True,
+        orphans=len(o.alive) + len(o.leftovers),
+    )
+    assert agents and all(_gone(p) for p in agents)
+    assert gone <= bound, gone  # 40 s before protocol v2 (issue 18)
+    _no_orphans(o)
+
+
+def test_fake_agent_token_does_not_hide_a_hung_agent(work, fmu_dir, clean):
+    """A stopped agent keeps its liveliness token until Zenoh's lease (10 s) and an outsider
+    declares alive/agent/4 too; with a 30 s step timeout, the missing signed beats end the run
+    within the alive timeout, naming the agent, the step and the forged token."""
+    k, victim = 40, 4
+    o = run_harness(
+        work,
+        "fake-agent-token",
+        "--intruder",
+        "tokens",
+        "--connect-at",
+        "20",
+        "--fault",
+        "stop-agent",
+        "--at",
+        str(k),
+        "--victim",
+        str(victim),
+        "--timeout",
+        "30",
+        fmu_dir=fmu_dir,
+    )
+    res = o.result
+    assert o.returncode == 0 and res is not None, o.describe()
+    detect = res["t_error"] - res["t_fault"] if res["t_error"] else None
+    bound = ALIVE_TIMEOUT + 1.5
+    rep = verify_cli(o.log)
+    record(
+        "agent SIGSTOP, fake agent token, 30 s step timeout",
+        step=k,
+        detected=detect is not None,
+        detect_s=detect,
+        bound_s=bound,
+        end_s=res["t_end"] - res["t_fault"],
+        end_bound_s=bound + 1.0 + GRACE + 2.0 + 2.0,
+        error=res["error"],
+        complete_up_to=rep["complete_up_to"],
+        expected_up_to=k,
+        log_intact=not rep["truncated"],
+        orphans=len(o.alive) + len(o.leftovers),
+    )
+    assert res["status"] == "error" and res["completed"] == k + 1, res["error"]
+    err = res["error"]
+    assert f"agent {victim} (vehicle{victim})" in err and f"step {k + 1}" in err, err
+    assert "silent" in err and "forged token" in err, err
+    assert detect is not None and detect <= bound, detect  # 30 s (the step timeout) in v1
+    assert rep["complete_up_to"] == k and not rep["truncated"]
+    assert_same_signals(clean.log, o.log, k + 1)
+    _no_orphans(o)
 
 
 # -- injected delay, reordering and duplicates; link policies --------------------------------

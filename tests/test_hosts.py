@@ -192,7 +192,8 @@ ROGUE = textwrap.dedent(
     import numpy as np
     import zenoh
     from bipform.agents.peer.runtime import make_zenoh_config
-    from bipform.agents.peer.wire import Kind, Signer, secret_from_hex
+    from bipform.agents.peer.keyring import ProcessKey, join_key
+    from bipform.agents.peer.wire import Kind, Signer
 
     mode, endpoint, config, run, key_file, stop, report = sys.argv[1:8]
     out = {"opened": False, "received": 0, "sent": 0, "error": None}
@@ -202,16 +203,30 @@ ROGUE = textwrap.dedent(
         out["opened"] = True
         sub = s.declare_subscriber(f"bipform/{run}/control", lambda sample: out.__setitem__(
             "received", out["received"] + 1))
-        signer = Signer(secret_from_hex(Path(key_file).read_text()), run)
+        key = ProcessKey.from_text(Path(key_file).read_text())
+        # v2 frames MACed with the one key this process holds (its join key): the ACL must
+        # stop them before any verifier sees them
+        class OneKey:  # whatever the channel: the join key it holds
+            def key(self, channel, k=join_key(key.secret, run)):
+                return k
+
+            def receivers(self, kind, sender, subject):
+                return (0,)
+
+        signer = Signer(OneKey(), run)
         deadline = time.monotonic() + 90
         k = 0
         while not Path(stop).exists() and time.monotonic() < deadline:
             k += 1
-            # validly signed, on keys that are not this subject's: the ACL must stop them
-            s.put(f"bipform/{run}/agent/2/u", signer.floats(Kind.U, 2, 2, 10**6 + k, np.zeros(6)))
-            s.put(f"bipform/{run}/agent/2/eta", signer.floats(Kind.ETA, 2, 2, 10**6 + k, np.zeros(4)))
-            s.put(f"bipform/{run}/plant/3/meas", signer.floats(Kind.MEAS, 0, 3, 10**6 + k, np.zeros(4)))
-            s.put(f"bipform/{run}/fmu/6/call", signer.floats(Kind.PLANT_STEP, 0, 6, 10**6 + k, np.zeros(1)))
+            # on keys that are not this subject's: the ACL must stop them
+            for key_, kind, snd, sub, n, to in (
+                (f"bipform/{run}/agent/2/u", Kind.U, 2, 2, 6, [0]),
+                (f"bipform/{run}/agent/2/eta", Kind.ETA, 2, 2, 4, [3]),
+                (f"bipform/{run}/plant/3/meas", Kind.MEAS, 0, 3, 4, [3]),
+                (f"bipform/{run}/fmu/6/call", Kind.PLANT_STEP, 0, 6, 1, [2**31 + 6]),
+            ):
+                frame = signer.encode(kind, snd, sub, 10**6 + k, bytes(8 * n), to=to)
+                s.put(key_, frame)
             out["sent"] += 4
             time.sleep(0.02)
         s.close()
@@ -260,7 +275,7 @@ def test_mutual_tls_and_acl_through_router_equal_single_host(lab, work):
                 rogues.append((name, p))
             # an agent whose certificate the CA never signed cannot join
             rogue_agent = lab.popen(
-                "C", [*BIPFORM, "agent", "--run", run, "--agent", "2", "--mode", "client",
+                "C", [*BIPFORM, "agent", "--run", run, "--agent", "1", "--mode", "client",
                       "-e", ep, "-c", client, "--join-timeout", "5", "--key-file", key],
                 cwd=certs["rogue"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             )  # fmt: skip

@@ -1091,6 +1091,8 @@ class PeerProcess:
             obj["inject"] = inject
         if self._direct_from is not None:
             obj["direct_from"] = self._direct_from
+        if self.forged_replies:
+            obj["forged_replies"] = self.forged_replies
         first.pub_u.put(self.signer.json(Kind.STATS, first.i, first.i, seq, obj))
 
     def inject_counts(self) -> dict[str, Any]:

@@ -340,6 +340,7 @@ class ZenohTransport:
         self.alive_timeout = 2.0  # s without a signed message: the agent counts as gone
         self.key_files: dict[str, Path] = {}
         self.forged_joins = 0
+        self._forged_replies: dict[str, int] = {}  # process (first agent) -> forged CONFIGs
         self._sizes: list[tuple[int, int, int]] = []
         self._meas_sizes: list[int] = []
         # the step path (see _exchange): encoders of r / MEAS, checkers of U, and the U
@@ -1020,6 +1021,8 @@ class ZenohTransport:
                     self._inject_reports[str(i)] = msg.obj["inject"]
                 if isinstance(msg.obj.get("direct_from"), int):
                     self._direct_from[str(i)] = msg.obj["direct_from"]
+                if isinstance(msg.obj.get("forged_replies"), int):
+                    self._forged_replies[str(i)] = msg.obj["forged_replies"]
             return
         if kind == Kind.ERROR:
             msg = v.verify(data, kinds=Kind.ERROR, sender=i, subject=i)
@@ -1079,7 +1082,10 @@ class ZenohTransport:
 
     def _check_silent(self, k: int, replies: list[AgentReply | None]) -> None:
         """Fail step k when an agent whose U(k) is missing sent no signed message for
-        :attr:`alive_timeout` (its liveliness token may be anyone's)."""
+        :attr:`alive_timeout` (its liveliness token may be anyone's); nothing to do when the
+        step timeout is no longer (it ends the wait first, naming the missing u)."""
+        if self.alive_timeout >= self.timeout:
+            return
         now = time.monotonic()
         for c, rep in zip(self._configs, replies, strict=True):
             if rep is not None:
@@ -1569,6 +1575,7 @@ class ZenohTransport:
                 rejected[reason] = rejected.get(reason, 0) + int(n)
         out = {
             "transport": self.name,
+            "protocol": VERSION,
             "run_id": self.run_id or None,
             "steps": self._k,
             "accepted": accepted,
@@ -1604,6 +1611,10 @@ class ZenohTransport:
         if inject:
             out["inject"] = inject
         out["direct_from"] = dict(self._direct_from)
+        if self.forged_joins:
+            out["forged_joins"] = self.forged_joins
+        if self._forged_replies:
+            out["forged_replies"] = dict(self._forged_replies)
         return out
 
     def _link_stats(self) -> dict[str, Any]:

@@ -60,7 +60,7 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 INTRUDER = HERE / "intruder.py"
 FAULTS = ("none", "kill-agent", "stop-agent", "kill-orchestrator")
-INTRUDER_MODES = ("record", "dup", "outsider", "insider")
+INTRUDER_MODES = ("record", "dup", "outsider", "insider", "squatter", "tokens")
 
 
 class Status:
@@ -88,8 +88,19 @@ class TimedTransport:
         self.name = inner.name
         self.t_error: float | None = None
         self.error_type: str | None = None
+        self.squatter: Intruder | None = None  # answers the configuration queries first
+        self.reports: dict[str, Any] = {}
 
     def start(self, setup: Any) -> None:
+        if self.squatter is not None:
+            # the orchestrator is up (session, queryable, token), no agent yet: the squatter
+            # joins the mesh and answers every configuration query with forgeries
+            self.inner.prepare(setup)
+            self.reports["ready"] = self.squatter.ask(
+                30.0, cmd="connect", endpoints=list(self.inner.endpoints), peers=1, keys={},
+                sizes={"h": 0, "u": {}, "meas": {}},
+            )  # fmt: skip
+            self.reports["squat"] = self.squatter.ask(10.0, cmd="squat")
         self.inner.start(setup)
 
     def exchange(self, k: int, r: Any, meas: Any, meanwhile: Any = None) -> Any:
@@ -120,8 +131,12 @@ class Intruder:
     ) -> None:
         env = dict(os.environ)
         env.pop("BIPFORM_SECRET", None)
-        if mode == "insider":  # a peer that holds the run's secret but sends malformed data
-            env["BIPFORM_SECRET"] = secret.hex()
+        if mode == "insider":  # holds agent 2's process key (what a compromised agent has)
+            from bipform.agents.peer.keyring import ProcessKey, process_secret
+
+            label = "agents/2"
+            key = ProcessKey(run_id, label, process_secret(secret, run_id, label))
+            env["BIPFORM_SECRET"] = key.to_text()
         argv = [sys.executable, str(INTRUDER), "--mode", mode, "--run", run_id]
         if capture:
             argv += ["--capture", capture]
@@ -194,6 +209,19 @@ def subscribers(configs: Sequence[Any], keys: Any) -> dict[str, list[str]]:
     return out
 
 
+def receiver_ids(configs: Sequence[Any], keys: Any) -> dict[str, list[int]]:
+    """Key expression -> the receiver ids whose MAC entries a message put on it carries."""
+    out: dict[str, list[int]] = {}
+    ids = [c.i for c in configs]
+    for j in [0, *ids]:
+        out[keys.eta(j)] = [c.i for c in configs if j in c.neighbours]
+    for i in ids:
+        out[keys.u(i)] = [0]
+        out[keys.meas(i)] = [i]
+    out[keys.control] = list(ids)
+    return out
+
+
 def expected_rejections(
     puts: Sequence[dict[str, Any]], subs: dict[str, list[str]]
 ) -> dict[str, dict[str, int]]:
@@ -201,8 +229,9 @@ def expected_rejections(
     out: dict[str, dict[str, int]] = {}
     for p in puts:
         for rcv in subs.get(p["key"], []):
+            reason = p.get("reasons", {}).get(rcv, p["reason"])
             slot = out.setdefault(rcv, {})
-            slot[p["reason"]] = slot.get(p["reason"], 0) + int(p["n"])
+            slot[reason] = slot.get(reason, 0) + int(p["n"])
     return out
 
 
@@ -323,11 +352,14 @@ class Injector:
                 endpoints=list(self.tr.endpoints),
                 peers=len(self.tr.processes) + 1,
                 keys={key: len(v) for key, v in subs.items()},
+                ids=receiver_ids(self.configs, RunKeys(self.tr.run_id)),
                 sizes=sizes,
             )
+            if a.intruder == "tokens":
+                self.reports["tokens"] = it.ask(10.0, cmd="tokens", agents=[a.victim])
             if a.intruder == "dup":
                 it.ask(10.0, cmd="dup_on")
-        if k == a.attack_at:
+        if k == a.attack_at and a.intruder not in ("tokens", "squatter"):
             if a.intruder == "record":
                 self.reports["saved"] = it.ask(20.0, cmd="save")
             elif a.intruder == "dup":
@@ -413,6 +445,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         agent_inject=agent_inject,
     )
     timed = TimedTransport(zt)
+    if args.intruder == "squatter":
+        timed.squatter = intruder
     logger = McapLogger(args.out, threaded=False)
     injector = Injector(args, zt, timed, logger, status, intruder)
     t0 = time.monotonic()
@@ -429,6 +463,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             design=dsg,
         )
     finally:
+        if intruder is not None and args.intruder == "squatter":
+            try:
+                timed.reports["squat_off"] = intruder.ask(10.0, cmd="squat_off")
+            except (RuntimeError, TimeoutError) as exc:
+                timed.reports["squat_off"] = {"error": str(exc)}
         intruder_status = intruder.close() if intruder is not None else None
     t_end = time.monotonic()
     subs = getattr(injector, "subs", None)
@@ -449,7 +488,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "pids": [p.pid for p in zt.processes],
         "returncodes": [p.poll() for p in zt.processes],
         "flushed": injector.flushed,
-        "intruder": injector.reports,
+        "intruder": {**timed.reports, **injector.reports},
         "intruder_status": intruder_status,
         "puts": injector.puts,
         "expected_rejections": expected_rejections(injector.puts, subs) if subs else {},

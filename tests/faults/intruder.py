@@ -1,16 +1,23 @@
 """An intruder peer for bipform's fault tests: captures, duplicates, replays and forges messages.
 
-    python tests/faults/intruder.py --mode record|dup|outsider|insider --run RUN
+    python tests/faults/intruder.py --mode record|dup|outsider|insider|squatter|tokens --run RUN
         [--capture FILE] [--replay FILE]          (driven by JSON lines on stdin)
 
 It opens its own Zenoh session (peer, 127.0.0.1, multicast scouting off) to the run's
 endpoint, meshes with every peer of the run, subscribes to ``bipform/<run>/**`` (remote
-origin only) and captures the genuine ETA / U / MEAS messages it sees. It does not know the
-run's secret, except in ``insider`` mode (``BIPFORM_SECRET``: a peer that holds the key but
-sends malformed data). Commands (one JSON object per line, one JSON reply per command):
+origin only) and captures the genuine ETA / U / MEAS messages it sees. It holds no key of
+the run, except in ``insider`` mode (``BIPFORM_SECRET``: the key file of process
+``agents/2``: it joins as agent 2 and so holds agent 2's keys, protocol v2). Commands (one
+JSON object per line, one JSON reply per command):
 
 ``connect``       endpoints, peers (how many sessions to mesh with), keys {key: receivers},
-                  sizes {h, u: {i: floats}, meas: {i: floats}} -> ``ready``
+                  ids {key: [receiver ids]}, sizes {h, u: {i: floats}, meas: {i: floats}}
+                  -> ``ready``
+``squat``         (mode squatter) a queryable on ``config/agent/*`` that answers every JOIN
+                  with forged replies (garbage, a plain-text refusal, a CONFIG and a refusal
+                  MACed with a wrong key) -> ``squatting``; ``squat_off`` -> how many queries
+``tokens``        (mode tokens) agents: ids -> liveliness tokens ``alive/orchestrator`` and
+                  ``alive/agent/<i>`` declared by this outsider -> ``tokens``
 ``dup_on``        from now on re-put every captured genuine message on its key at once
 ``dup_off``       stop; reply with what was put
 ``replay_steps``  k: re-put, on every key, the newest captured message of a step <= k - 2
@@ -26,11 +33,18 @@ outsider  wrong secret (bad_mac) on every eta/u/meas key and a forged ``abort`` 
           control key; another run's tag (foreign_run); unsigned garbage and short frames
           (malformed); NaN values under a wrong MAC (bad_mac); the right layout with a zero
           MAC (bad_mac).
-insider   signed with the run's secret, but: wrong number of floats, NaN / +inf / -inf,
-          another run id (foreign_run), version 2 (version), the wrong sender for the key
-          (wrong_sender), the wrong kind for the key (wrong_kind), a step far ahead (future),
-          a length field that disagrees (malformed), unknown flag bits (malformed), a
-          control message whose payload is not a JSON object (malformed).
+insider   agent 2's keys (v2: a MAC per receiver, keyed per link): (a) every message kind
+          as someone else -- eta of 0, 1, 3, 4, 5, 6, u / READY / ERROR / STATS / BEAT of
+          other agents, measurements of other plants, a CONTROL abort -- MACed with the keys
+          it holds (bad_mac everywhere: it holds no key of those channels); (b) with its own
+          channel and link keys: wrong number of floats, NaN / +inf, another run id
+          (foreign_run), version 1 (version), the wrong sender for the key (wrong_sender),
+          the wrong kind for the key (wrong_kind), a step far ahead (future), a length field
+          that disagrees, unknown flag bits, a cut frame (malformed), a CONTROL whose payload
+          is not a JSON object (malformed at process 2, the only receiver it has a key of).
+
+A put's ``reason`` holds for every receiver of its key unless ``reasons`` {receiver name:
+reason} says otherwise (v2: receivers of one message check different keys).
 """
 
 from __future__ import annotations
@@ -48,9 +62,26 @@ from typing import Any
 
 import numpy as np
 import zenoh
+from bipform.agents.peer.keyring import (
+    JoinKeyRing,
+    PeerKeyRing,
+    ProcessKey,
+    RunKeyRing,
+    join_key,
+)
 from bipform.agents.peer.keys import RunKeys
 from bipform.agents.peer.runtime import make_zenoh_config
-from bipform.agents.peer.wire import HEADER_SIZE, MAGIC, TAG_SIZE, Kind, Signer, run_tag
+from bipform.agents.peer.sealing import open_keys
+from bipform.agents.peer.wire import (
+    ENTRY_SIZE,
+    HEADER_SIZE,
+    MAGIC,
+    VERSION,
+    Kind,
+    Signer,
+    Verifier,
+    run_tag,
+)
 
 WRONG_SECRET = b"a guessed secret, not the run's one"
 OTHER_RUN = "another-run"
@@ -82,18 +113,27 @@ class Intruder:
         self.dup_puts: dict[str, int] = {}
         self._q: queue.Queue = queue.Queue()
         self._keep: list[Any] = []
-        secret = os.environ.get("BIPFORM_SECRET")
-        self.secret = bytes.fromhex(secret) if secret else None
-        if mode == "insider" and self.secret is None:
-            raise SystemExit("intruder: insider mode needs BIPFORM_SECRET")
+        text = os.environ.get("BIPFORM_SECRET")
+        self.key = ProcessKey.from_text(text) if text else None
+        if mode == "insider" and self.key is None:
+            raise SystemExit("intruder: insider mode needs BIPFORM_SECRET (agents/2's key)")
+        self.ring = PeerKeyRing()  # insider: agent 2's keys, from its CONFIG
+        self.ids: dict[str, list[int]] = {}
+        self.squat_queries = 0
         self._worker = threading.Thread(target=self._work, daemon=True)
         self._worker.start()
 
     # -- zenoh ---------------------------------------------------------------------------
     def connect(
-        self, endpoints: list[str], peers: int, keys: dict[str, int], sizes: dict[str, Any]
+        self,
+        endpoints: list[str],
+        peers: int,
+        keys: dict[str, int],
+        sizes: dict[str, Any],
+        ids: dict[str, list[int]] | None = None,
     ) -> dict[str, Any]:
         self.receivers = dict(keys)
+        self.ids = dict(ids or {})
         self.sizes = sizes
         s = self.session = zenoh.open(
             make_zenoh_config(connect=endpoints, listen=["tcp/127.0.0.1:0"])
@@ -122,7 +162,42 @@ class Intruder:
             20,
             "the subscribers of the run's keys",
         )
+        if self.mode == "insider":
+            self._join_as(2)
         return {"event": "ready", "peers": len(list(s.info.peers_zid()))}
+
+    def _join_as(self, i: int) -> None:
+        """Ask the orchestrator for agent i's configuration with agent i's process key: what
+        a compromised agent process holds (its keys, never the run's)."""
+        assert self.key is not None and self.session is not None
+        ring = JoinKeyRing(join_key(self.key.secret, self.run_id))
+        join = Signer(ring, self.run_id).json(
+            Kind.JOIN,
+            i,
+            i,
+            0,
+            {"agent": i, "agents": [i], "process": self.key.process, "protocol": VERSION},
+        )
+        for _ in range(50):
+            for reply in self.session.get(
+                self.keys.config(i),
+                payload=join,
+                timeout=5.0,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            ):
+                if reply.ok is None:
+                    continue
+                msg = Verifier(ring, self.run_id, me=i).verify(
+                    reply.ok.payload.to_bytes(), kinds=Kind.CONFIG, sender=0, subject=i
+                )
+                if msg is not None and msg.obj is not None and "keys" in msg.obj:
+                    keys, out = open_keys(
+                        self.key.secret, self.run_id, i, msg.obj["keys"], who="intruder"
+                    )
+                    self.ring.add(keys, out=out)
+                    return
+            time.sleep(0.1)
+        raise RuntimeError(f"intruder: no configuration of agent {i}")
 
     def _work(self) -> None:
         while True:
@@ -131,7 +206,7 @@ class Intruder:
                 if item is None:
                     return
                 key, data = item
-                if len(data) < HEADER_SIZE + TAG_SIZE or data[:4] != MAGIC:
+                if len(data) < HEADER_SIZE + ENTRY_SIZE or data[:4] != MAGIC:
                     continue
                 _, _, kind, flags, _, _, k, _, _ = _HEADER.unpack_from(data)
                 if kind not in _FLOAT_KINDS or flags:
@@ -223,18 +298,23 @@ class Intruder:
     def _ids(self) -> list[int]:
         return sorted(int(i) for i in self.sizes["u"])
 
+    def _to(self, key: str) -> list[int]:
+        """The receiver ids of ``key`` (each gets a MAC entry)."""
+        return self.ids.get(key) or [0]
+
     def _outsider(self, now: int, puts: list[dict[str, Any]]) -> None:
         K = self.keys
         h = int(self.sizes["h"])
-        wrong = Signer(WRONG_SECRET, self.run_id)
-        other = Signer(WRONG_SECRET, OTHER_RUN)
+        to = self._to
+        wrong = _Forge(RunKeyRing(WRONG_SECRET, self.run_id), self.run_id, to)
+        other = _Forge(RunKeyRing(WRONG_SECRET, OTHER_RUN), OTHER_RUN, to)
         ids = self._ids()
         put = self._put
         for j in [0, *ids]:
             put(
                 puts,
                 K.eta(j),
-                wrong.floats(Kind.ETA, j, j, now, np.full(h, 1e3)),
+                wrong.floats(K.eta(j), Kind.ETA, j, j, now, np.full(h, 1e3)),
                 "bad_mac",
                 f"eta_{j}({now}) under a wrong secret",
             )
@@ -243,42 +323,42 @@ class Intruder:
             put(
                 puts,
                 K.u(i),
-                wrong.floats(Kind.U, i, i, now, np.zeros(nu)),
+                wrong.floats(K.u(i), Kind.U, i, i, now, np.zeros(nu)),
                 "bad_mac",
                 f"u_{i}({now}) under a wrong secret",
             )
             put(
                 puts,
                 K.meas(i),
-                wrong.floats(Kind.MEAS, 0, i, now, np.full(nm, -5.0)),
+                wrong.floats(K.meas(i), Kind.MEAS, 0, i, now, np.full(nm, -5.0)),
                 "bad_mac",
                 f"measurement of plant {i} under a wrong secret",
             )
         put(
             puts,
             K.control,
-            wrong.json(Kind.CONTROL, 0, 0, 10**6, {"cmd": "abort", "reason": "forged"}),
+            wrong.json(K.control, Kind.CONTROL, 0, 0, 10**6, {"cmd": "abort", "reason": "forged"}),
             "bad_mac",
             "a forged abort under a wrong secret",
         )
         put(
             puts,
             K.eta(4),
-            other.floats(Kind.ETA, 4, 4, now, np.zeros(h)),
+            other.floats(K.eta(4), Kind.ETA, 4, 4, now, np.zeros(h)),
             "foreign_run",
             "eta_4 with another run's tag",
         )
         put(
             puts,
             K.u(1),
-            other.floats(Kind.U, 1, 1, now, np.zeros(int(self.sizes["u"]["1"]))),
+            other.floats(K.u(1), Kind.U, 1, 1, now, np.zeros(int(self.sizes["u"]["1"]))),
             "foreign_run",
             "u_1 with another run's tag",
         )
         put(
             puts,
             K.control,
-            other.json(Kind.CONTROL, 0, 0, 1, {"cmd": "stop"}),
+            other.json(K.control, Kind.CONTROL, 0, 0, 1, {"cmd": "stop"}),
             "foreign_run",
             "a stop with another run's tag",
         )
@@ -288,7 +368,7 @@ class Intruder:
         put(
             puts,
             K.eta(4),
-            wrong.floats(Kind.ETA, 4, 4, now, np.full(h, np.nan)),
+            wrong.floats(K.eta(4), Kind.ETA, 4, 4, now, np.full(h, np.nan)),
             "bad_mac",
             "NaN values under a wrong secret",
         )
@@ -299,202 +379,166 @@ class Intruder:
             payload = np.zeros(n).tobytes()
             body = (
                 _HEADER.pack(
-                    MAGIC, 1, int(kind), 0, snd, sub, now, run_tag(self.run_id), len(payload)
+                    MAGIC, VERSION, int(kind), 0, snd, sub, now, run_tag(self.run_id), len(payload)
                 )
                 + payload
             )
-            put(puts, key, body + bytes(TAG_SIZE), "bad_mac", "the right layout, a zero MAC")
+            zeros = b"".join(struct.pack("<I", r) + bytes(ENTRY_SIZE - 4) for r in to(key))
+            put(puts, key, body + zeros, "bad_mac", "the right layout, zero MACs")
 
     def _insider(self, now: int, puts: list[dict[str, Any]]) -> None:
         K = self.keys
         h = int(self.sizes["h"])
-        assert self.secret is not None
-        S = Signer(self.secret, self.run_id)
-        other = Signer(self.secret, OTHER_RUN)
         ids = self._ids()
         put = self._put
+        own = self.ring.key("orch/2")
+        assert own is not None, "the insider holds no keys of agent 2"
+        # (a) as someone else, on every message kind: the best it can do is to MAC with a key
+        # it holds; never an entry for agent 2's own process (that would be lying to itself)
+        fake = _Forge(_OneKey(own), self.run_id, lambda key: [r for r in self._to(key) if r != 2])
         eta = np.full(h, 0.25)
         for j in [0, *ids]:
+            if j == 2:
+                continue
             put(
                 puts,
                 K.eta(j),
-                S.floats(Kind.ETA, j, j, now, np.zeros(h + 1)),
-                "malformed",
-                f"eta_{j} with {h + 1} floats",
+                fake.floats(K.eta(j), Kind.ETA, j, j, now, eta),
+                "bad_mac",
+                f"eta_{j}({now}) forged by agent 2",
             )
-        put(
-            puts,
-            K.eta(4),
-            S.floats(Kind.ETA, 4, 4, now, np.array([0, np.nan, 0, 0.0])),
-            "malformed",
-            "eta_4 with a NaN",
-        )
-        put(
-            puts,
-            K.eta(1),
-            S.floats(Kind.ETA, 1, 1, now, np.full(h, np.inf)),
-            "malformed",
-            "eta_1 = +inf",
-        )
-        put(
-            puts,
-            K.eta(0),
-            S.floats(Kind.ETA, 0, 0, now, np.full(h, -np.inf)),
-            "malformed",
-            "r = -inf",
-        )
         for i in ids:
+            if i == 2:
+                continue
             nu, nm = int(self.sizes["u"][str(i)]), int(self.sizes["meas"][str(i)])
             put(
                 puts,
                 K.u(i),
-                S.floats(Kind.U, i, i, now, np.zeros(nu - 1)),
-                "malformed",
-                f"u_{i} with {nu - 1} floats",
+                fake.floats(K.u(i), Kind.U, i, i, now, np.zeros(nu)),
+                "bad_mac",
+                f"u_{i}({now}) forged by agent 2",
             )
             put(
                 puts,
                 K.meas(i),
-                S.floats(Kind.MEAS, 0, i, now, np.full(nm, np.inf)),
-                "malformed",
-                f"measurement of plant {i} = +inf",
+                fake.floats(K.meas(i), Kind.MEAS, 0, i, now, np.full(nm, 3.0)),
+                "bad_mac",
+                f"measurement of plant {i} forged by agent 2",
             )
+        for kind, i, obj, what in (
+            (Kind.ERROR, 3, {"error": "forged", "step": now}, "an ERROR of agent 3"),
+            (Kind.READY, 5, {"agents": [5]}, "a READY of agent 5"),
+            (Kind.STATS, 6, {"agents": {}}, "a STATS of agent 6"),
+            (Kind.BEAT, 1, {}, "a BEAT of agent 1"),
+        ):
+            put(puts, K.u(i), fake.json(K.u(i), kind, i, i, now, obj), "bad_mac", what + " forged")
+        put(
+            puts,
+            K.control,
+            fake.json(K.control, Kind.CONTROL, 0, 0, 10**6, {"cmd": "abort", "reason": "forged"}),
+            "bad_mac",
+            "a CONTROL abort forged by agent 2",
+        )
+        # (b) with its own keys (its channel orch/2, its link 2 -> 3): malformed in every way
+        S = Signer(self.ring, self.run_id)
+        other = Signer(self.ring, OTHER_RUN)
         nu2 = int(self.sizes["u"]["2"])
+        e2 = K.eta(2)
+        put(puts, e2, S.floats(Kind.ETA, 2, 2, now, np.zeros(h + 1)), "malformed", "eta_2 +1 float")
+        put(puts, e2, S.floats(Kind.ETA, 2, 2, now, np.full(h, np.nan)), "malformed", "eta_2 NaN")
+        put(puts, K.u(2), S.floats(Kind.U, 2, 2, now, np.zeros(nu2 - 1)), "malformed", "u_2 -1")
+        put(puts, K.u(2), S.floats(Kind.U, 2, 2, now, np.full(nu2, np.inf)), "malformed", "u_2 inf")
+        put(puts, e2, other.floats(Kind.ETA, 2, 2, now, eta), "foreign_run", "eta_2, another run")
         put(
             puts,
             K.u(2),
-            S.floats(Kind.U, 2, 2, now, np.full(nu2, np.nan)),
-            "malformed",
-            "u_2 = NaN",
-        )
-        nm3 = int(self.sizes["meas"]["3"])
-        put(
-            puts,
-            K.meas(3),
-            S.floats(Kind.MEAS, 0, 3, now, np.zeros(nm3 + 2)),
-            "malformed",
-            f"measurement of plant 3 with {nm3 + 2} floats",
-        )
-        put(
-            puts,
-            K.eta(4),
-            other.floats(Kind.ETA, 4, 4, now, eta),
-            "foreign_run",
-            "eta_4 signed for another run id",
-        )
-        put(
-            puts,
-            K.u(1),
-            other.floats(Kind.U, 1, 1, now, np.zeros(int(self.sizes["u"]["1"]))),
-            "foreign_run",
-            "u_1 signed for another run id",
-        )
-        put(
-            puts,
-            K.eta(4),
-            S.encode(Kind.ETA, 4, 4, now, eta.tobytes(), version=2),
+            S.encode(Kind.U, 2, 2, now, bytes(8 * nu2), version=1),
             "version",
-            "eta_4 in wire protocol version 2",
-        )
-        put(
-            puts,
-            K.u(6),
-            S.encode(Kind.U, 6, 6, now, bytes(8 * int(self.sizes["u"]["6"])), version=2),
-            "version",
-            "u_6 in wire protocol version 2",
-        )
-        put(
-            puts,
-            K.eta(4),
-            S.floats(Kind.ETA, 5, 5, now, eta),
-            "wrong_sender",
-            "eta_5 on agent 4's key",
+            "u_2 in wire protocol version 1",
         )
         put(
             puts,
             K.u(3),
-            S.floats(Kind.U, 4, 4, now, np.zeros(int(self.sizes["u"]["4"]))),
+            S.floats(Kind.U, 2, 2, now, np.zeros(nu2)),
             "wrong_sender",
-            "u_4 on agent 3's key",
+            "u_2 on agent 3's key",
         )
         put(
             puts,
-            K.meas(2),
-            S.floats(Kind.MEAS, 1, 2, now, np.zeros(int(self.sizes["meas"]["2"]))),
-            "wrong_sender",
-            "a measurement of plant 2 signed by agent 1",
-        )
-        put(
-            puts,
-            K.eta(4),
-            S.floats(Kind.U, 4, 4, now, eta),
+            K.u(2),
+            S.floats(Kind.MEAS, 0, 2, now, np.zeros(4), to=[0]),
             "wrong_kind",
-            "a U message on agent 4's eta key",
+            "a MEAS message (channel orch/2) on agent 2's u key",
         )
+        put(puts, e2, S.floats(Kind.ETA, 2, 2, now + 50, eta), "future", f"eta_2({now + 50})")
         put(
             puts,
-            K.meas(1),
-            S.floats(Kind.ETA, 1, 1, now, eta),
-            "wrong_kind",
-            "an ETA message on plant 1's measurement key",
-        )
-        put(
-            puts,
-            K.u(5),
-            S.floats(Kind.MEAS, 0, 5, now, np.zeros(4)),
-            "wrong_kind",
-            "a MEAS message on agent 5's u key",
-        )
-        put(puts, K.eta(4), S.floats(Kind.ETA, 4, 4, now + 50, eta), "future", f"eta_4({now + 50})")
-        put(
-            puts,
-            K.u(5),
-            S.floats(Kind.U, 5, 5, now + 50, np.zeros(int(self.sizes["u"]["5"]))),
+            K.u(2),
+            S.floats(Kind.U, 2, 2, now + 50, np.zeros(nu2)),
             "future",
-            f"u_5({now + 50})",
+            f"u_2({now + 50})",
         )
+        put(puts, e2, S.floats(Kind.ETA, 2, 2, now, eta) + b"\x00", "malformed", "1 byte more")
         put(
             puts,
-            K.meas(6),
-            S.floats(Kind.MEAS, 0, 6, now + 50, np.zeros(int(self.sizes["meas"]["6"]))),
-            "future",
-            f"measurement of plant 6 at step {now + 50}",
-        )
-        put(
-            puts,
-            K.eta(4),
-            S.floats(Kind.ETA, 4, 4, now, eta) + b"\x00",
-            "malformed",
-            "a length field that disagrees with the frame",
-        )
-        put(
-            puts,
-            K.eta(4),
-            S.floats(Kind.ETA, 4, 4, now, eta, flags=0x0100),
+            e2,
+            S.floats(Kind.ETA, 2, 2, now, eta, flags=0x0100),
             "malformed",
             "unknown flag bits",
         )
-        put(
-            puts,
-            K.eta(4),
-            S.floats(Kind.ETA, 4, 4, now, eta)[:60],
-            "malformed",
-            "a frame cut at 60 bytes",
+        put(puts, e2, S.floats(Kind.ETA, 2, 2, now, eta)[:60], "malformed", "a frame cut at 60")
+        others = {f"process {i}": "bad_mac" for i in ids if i != 2}
+        for n, payload, what in (
+            (0, b"\xff\xfe", "a CONTROL that is not UTF-8 JSON"),
+            (1, b"[1]", "a CONTROL whose JSON is not an object"),
+        ):
+            # one key for every entry: valid only for process 2 (orch/2), bad_mac elsewhere
+            data = Signer(_OneKey(own), self.run_id).encode(
+                Kind.CONTROL, 0, 0, 10**6 + n, payload, to=self._to(K.control)
+            )
+            puts.append(
+                {"key": K.control, "reason": "malformed", "n": 1, "what": what, "reasons": others}
+            )
+            self.pubs[K.control].put(data)
+
+    # -- the join and liveliness attacks ---------------------------------------------------
+    def squat(self) -> dict[str, Any]:
+        """A queryable on every agent's configuration key that answers with forgeries."""
+        assert self.session is not None
+        wrong = Signer(_OneKey(b"w" * 32), self.run_id)
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                i = int(str(query.key_expr).rsplit("/", 1)[-1])
+                self.squat_queries += 1
+                query.reply(query.key_expr, b"\x00garbage instead of a configuration")
+                fake = {"config": {"i": i}, "run": self.run_id, "protocol": VERSION}
+                query.reply(query.key_expr, wrong.json(Kind.CONFIG, 0, i, 0, fake, to=[i]))
+                query.reply_err(f"run {self.run_id} has no agent {i} (a forged refusal)")
+            except Exception:  # noqa: BLE001 - a bad query: ignore
+                pass
+            finally:
+                query.drop()
+
+        self._keep.append(
+            self.session.declare_queryable(
+                f"{self.keys.root}/config/agent/*",
+                zenoh.handlers.Callback(on_query, indirect=False),
+            )
         )
-        put(
-            puts,
-            K.control,
-            S.encode(Kind.CONTROL, 0, 0, 10**6, b"\xff\xfe"),
-            "malformed",
-            "a control message that is not UTF-8 JSON",
-        )
-        put(
-            puts,
-            K.control,
-            S.encode(Kind.CONTROL, 0, 0, 10**6 + 1, b"[1]"),
-            "malformed",
-            "a control message whose JSON is not an object",
-        )
+        return {"event": "squatting"}
+
+    def squat_off(self) -> dict[str, Any]:
+        return {"event": "squat_off", "queries": self.squat_queries}
+
+    def tokens(self, agents: list[int]) -> dict[str, Any]:
+        """Liveliness tokens for the orchestrator and the given agents: anyone can declare
+        them; a run that trusts them keeps a dead peer alive."""
+        assert self.session is not None
+        names = [self.keys.alive_orchestrator, *[self.keys.alive_agent(i) for i in agents]]
+        for key in names:
+            self._keep.append(self.session.liveliness().declare_token(key))
+        return {"event": "tokens", "tokens": names}
 
     def _replay_run(self, puts: list[dict[str, Any]]) -> None:
         """The newest captured message per key of an earlier run, on this run's keys."""
@@ -520,9 +564,40 @@ class Intruder:
                 )
 
 
+class _OneKey:
+    """A forger's ring: one key it holds, used for whatever channel it signs."""
+
+    def __init__(self, key: bytes) -> None:
+        self._key = key
+
+    def key(self, channel: str) -> bytes:
+        return self._key
+
+    def receivers(self, kind: int, sender: int, subject: int) -> tuple[int, ...]:
+        return (0,)
+
+
+class _Forge:
+    """A Signer whose messages carry MAC entries for the receivers of the key they go to."""
+
+    def __init__(self, ring: Any, run_id: str, to: Any) -> None:
+        self._s = Signer(ring, run_id)
+        self._to = to
+
+    def floats(self, key: str, kind: Kind, snd: int, sub: int, k: int, *arrays: Any) -> bytes:
+        return self._s.floats(kind, snd, sub, k, *arrays, to=self._to(key))
+
+    def json(self, key: str, kind: Kind, snd: int, sub: int, k: int, obj: Any) -> bytes:
+        return self._s.json(kind, snd, sub, k, obj, to=self._to(key))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--mode", choices=("record", "dup", "outsider", "insider"), required=True)
+    ap.add_argument(
+        "--mode",
+        choices=("record", "dup", "outsider", "insider", "squatter", "tokens"),
+        required=True,
+    )
     ap.add_argument("--run", required=True)
     ap.add_argument("--capture", default=None)
     ap.add_argument("--replay", default=None)
