@@ -17,8 +17,9 @@ arrays), no plant, no log; the same threading as the real rows (agents handle ME
 the Zenoh callback once the run started; the orchestrator is woken once per step, when every
 U is in). ``bare signed``: the same loop, every step message built by the runtime's
 ``FloatEncoder`` and checked by its ``FloatStream`` (HMAC-SHA256, run tag, step window)
-on every receiver, the orchestrator included; still no law, plant or log: the floor of a
-signed lock-step. ``transport``: ``ZenohTransport.exchange`` with the
+on every receiver, the orchestrator included, with protocol v2's keys: one key per link and
+agent channel, one MAC per receiver (an eta_j carries a MAC for each out-neighbour of j,
+each receiver checks its own); still no law, plant or log: the floor of a signed lock-step. ``transport``: ``ZenohTransport.exchange`` with the
 real agent runtime (signed, verified messages, the control law), fed fixed r and x (no
 plant, no log). Each repetition starts fresh processes, runs ``--warmup`` steps, then
 times ``--steps`` steps; the rows' repetitions are interleaved and each row reports its median
@@ -43,9 +44,10 @@ from typing import Any
 import numpy as np
 
 _K = struct.Struct("<Q")
-#: what a signed message has beyond the step number and the floats (36 B header - 8 + 32 B
-#: MAC): the bare messages carry it as zeros, so both rows move the same bytes
-_PAD = bytes(36 - 8 + 32)
+#: what a signed message has beyond the step number and the floats (36 B header - 8 + one
+#: 36 B MAC entry): the bare messages carry it as zeros, so both rows move about the same
+#: bytes (a signed eta_j carries one entry per out-neighbour of j, protocol v2)
+_PAD = bytes(36 - 8 + 36)
 _SECRET = bytes(range(32))
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = ROOT / "specs" / "paper_example.toml"
@@ -65,12 +67,16 @@ def bare_agent(
     connect: str,
     sizes: tuple[int, int, int],
     signed: bool = False,
+    out: dict[int, list[int]] | None = None,
 ) -> int:
     """Bare agents: same keys, message pattern and message sizes as the runtime, the same
     threading (a worker thread for the join, then MEAS / ETA handled in the Zenoh callback,
     one lock), no arithmetic; no MAC, or (``signed``) the runtime's signing and checking of
-    every step message and nothing else."""
+    every step message and nothing else: protocol v2, the keys the orchestrator hands these
+    agents (their links and channels only) and one MAC per receiver (``out``: node j -> the
+    agents with an in-link from j)."""
     import zenoh
+    from bipform.agents.peer.keyring import PeerKeyRing, RunKeyRing
     from bipform.agents.peer.keys import RunKeys
     from bipform.agents.peer.wire import Kind, Signer, Verifier
 
@@ -91,13 +97,21 @@ def bare_agent(
             subs_of.setdefault(j, []).append(i)
     eta_pad = np.arange(h, dtype="<f8").tobytes() + _PAD
     u_pad = np.arange(n_u + h, dtype="<f8").tobytes() + _PAD
-    # signed: the runtime's step-path encoders and checkers (specs/protocol.md section 5)
-    signer, verifier = Signer(_SECRET, run), Verifier(_SECRET, run)
+    # signed: the runtime's step-path encoders and checkers (specs/protocol.md section 5),
+    # with what the CONFIG replies would hand this process (section 7.2)
+    orch = RunKeyRing(_SECRET, run, out=out or {})
+    ring = PeerKeyRing()
+    for i in ids:
+        ring.add(orch.agent_keys(i), out={i: orch.out.get(i, ())})
+    signer = Signer(ring, run)
+    verifier = {i: Verifier(ring, run, me=i) for i in ids}
     eta_vals, u_vals = np.arange(h, dtype=float), np.arange(n_u + h, dtype=float)
     eta_enc = {i: signer.float_stream(Kind.ETA, i, i, h) for i in ids}
     u_enc = {i: signer.float_stream(Kind.U, i, i, n_u + h) for i in ids}
-    meas_chk = {i: verifier.float_stream(Kind.MEAS, 0, i, n_meas) for i in ids}
-    eta_chk = {j: verifier.float_stream(Kind.ETA, j, j, h) for i in ids for j in links[i]}
+    meas_chk = {i: verifier[i].float_stream(Kind.MEAS, 0, i, n_meas) for i in ids}
+    eta_chk = {
+        (i, j): verifier[i].float_stream(Kind.ETA, j, j, h) for i in ids for j in links[i]
+    }
     step = dict.fromkeys(ids, 0)
     u_sent = dict.fromkeys(ids, False)
     meas: dict[int, set[int]] = {i: set() for i in ids}
@@ -141,11 +155,9 @@ def bare_agent(
             meas[val].add(k)
             advance(val)
         else:
-            k = step_of(eta_chk.get(val), data)
-            if k is None:
-                return
-            for i in subs_of.get(val, ()):
-                if k >= step[i]:
+            for i in subs_of.get(val, ()):  # each receiver checks its own MAC (v2)
+                k = step_of(eta_chk.get((i, val)), data)
+                if k is not None and k >= step[i]:
                     etas.setdefault((i, k), set()).add(val)
                     advance(i)
         while pending:
@@ -242,6 +254,7 @@ def bare_row(steps: int, warmup: int, per_process: int, signed: bool = False) ->
     """One repetition of the bare loop (``signed``: every step message signed and checked as
     the runtime does it); returns steps/s."""
     import zenoh
+    from bipform.agents.peer.keyring import RunKeyRing
     from bipform.agents.peer.keys import RunKeys
     from bipform.agents.peer.wire import Kind, Signer, Verifier
     from bipform.orchestrator.transports.zenoh_transport import free_port
@@ -263,7 +276,12 @@ def bare_row(steps: int, warmup: int, per_process: int, signed: bool = False) ->
     seen: set[int] = set()
     c0 = configs[0]
     sizes = (int(c0.K1.shape[1]), c0.m, int(c0.eta0.shape[0]))
-    signer, verifier = Signer(_SECRET, run), Verifier(_SECRET, run)
+    out: dict[int, list[int]] = {}
+    for c in configs:
+        for j in c.neighbours:
+            out.setdefault(int(j), []).append(c.i)
+    ring = RunKeyRing(_SECRET, run, out=out, control=ids)  # the orchestrator's keys (v2)
+    signer, verifier = Signer(ring, run), Verifier(ring, run, me=0)
     u_chk = {i: verifier.float_stream(Kind.U, i, i, sizes[1] + sizes[2]) for i in ids}
     r_enc = signer.float_stream(Kind.ETA, 0, 0, sizes[2])
     meas_enc = [signer.float_stream(Kind.MEAS, 0, i, sizes[0]) for i in ids]
@@ -311,6 +329,7 @@ def bare_row(steps: int, warmup: int, per_process: int, signed: bool = False) ->
                             "connect": ep,
                             "sizes": sizes,
                             "signed": signed,
+                            "out": {str(j): v for j, v in out.items()},
                         }
                     ),
                 ]
@@ -429,6 +448,7 @@ def main(argv: list[str] | None = None) -> int:
             spec["connect"],
             tuple(spec["sizes"]),
             bool(spec.get("signed", False)),
+            {int(j): v for j, v in spec.get("out", {}).items()},
         )
     _SCENARIO["agents"] = args.agents
     results: dict[str, dict] = {}

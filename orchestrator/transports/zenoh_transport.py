@@ -457,6 +457,7 @@ class ZenohTransport:
             )
             self._open()
             self._declare()
+            self._start_beats()  # from the first JOIN on: agents count silence from there
             if self._external_groups() or self._remote:
                 self._announce(self.join_timeout)
         except BaseException as exc:
@@ -509,7 +510,6 @@ class ZenohTransport:
             now = time.monotonic()
             for c in self._configs:
                 self._seen[c.i] = max(self._seen.get(c.i, now), now)
-            self._start_beats()
         except BaseException as exc:
             self._failed = self._failed or f"start failed: {exc}"
             raise
@@ -1059,9 +1059,10 @@ class ZenohTransport:
         return seq
 
     def _start_beats(self) -> None:
-        """Signed liveness of the orchestrator: CONTROL beat every _BEAT_PERIOD until close
-        (an agent that hears no signed message for its alive timeout stops, whatever the
-        liveliness token says)."""
+        """Signed liveness of the orchestrator: CONTROL beat every _BEAT_PERIOD from the
+        moment agents can join until close (an agent that hears no signed message for its
+        alive timeout stops, whatever the liveliness token says; the orchestrator may be busy
+        elsewhere meanwhile, e.g. waiting for a plant host)."""
         stop = self._beats_stop
 
         def run() -> None:
