@@ -109,9 +109,7 @@ def bare_agent(
     eta_enc = {i: signer.float_stream(Kind.ETA, i, i, h) for i in ids}
     u_enc = {i: signer.float_stream(Kind.U, i, i, n_u + h) for i in ids}
     meas_chk = {i: verifier[i].float_stream(Kind.MEAS, 0, i, n_meas) for i in ids}
-    eta_chk = {
-        (i, j): verifier[i].float_stream(Kind.ETA, j, j, h) for i in ids for j in links[i]
-    }
+    eta_chk = {(i, j): verifier[i].float_stream(Kind.ETA, j, j, h) for i in ids for j in links[i]}
     step = dict.fromkeys(ids, 0)
     u_sent = dict.fromkeys(ids, False)
     meas: dict[int, set[int]] = {i: set() for i in ids}

@@ -328,7 +328,9 @@ def test_clean_run_verifies_and_rejects_nothing(clean):
     assert set(stats["direct_from"]) == {str(i) for i in range(1, 7)}  # callbacks from k <= 1
     assert max(stats["direct_from"].values()) <= 1
     saved = clean.result["intruder"]["saved"]
-    assert len(saved["seen"]) == 1 + 6 + 6 + 6, saved  # r, eta_1..6, u_1..6, meas_1..6
+    # r, eta of 1-4 and 6 (agent 5 has no out-neighbour: it puts no ETA, protocol v2),
+    # u_1..6, meas_1..6
+    assert len(saved["seen"]) == 1 + 5 + 6 + 6, saved
     _no_orphans(clean)
     assert all(rc == 0 for rc in clean.result["returncodes"])
 
@@ -718,7 +720,9 @@ def test_insider_cannot_speak_for_others_and_its_malformed_messages_have_a_reaso
         "insider (agent 2's keys): forged as others + malformed",
         {"bad_mac", "malformed", "foreign_run", "version", "wrong_sender", "wrong_kind", "future"},
     )
-    forged = [p for p in o.result["puts"] if "forged by agent 2" in p["what"] or " forged" in p["what"]]
+    forged = [
+        p for p in o.result["puts"] if "forged by agent 2" in p["what"] or " forged" in p["what"]
+    ]
     kinds = {p["what"].split("(")[0].split(" of ")[0] for p in forged}
     assert len(forged) >= 20 and {"eta_0", "a CONTROL abort forged by agent 2"} <= kinds | {
         p["what"] for p in forged
@@ -736,6 +740,8 @@ def test_outsider_queryable_cannot_block_the_join(work, fmu_dir, clean):
         "outsider-queryable",
         "--intruder",
         "squatter",
+        "--grace",
+        "5",  # an extra peer in the mesh: the agents' session close takes about 1.2 s
         run_id=f"faults-{TAG}-squat",
         secret=SECRETS["out"],
         fmu_dir=fmu_dir,

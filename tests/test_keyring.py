@@ -22,6 +22,7 @@ from bipform.agents.peer.keyring import (
 )
 from bipform.agents.peer.sealing import open_keys, seal_keys
 from bipform.agents.peer.wire import FMU_BASE, Kind, Signer, Verifier, channel_of
+
 from bipform.errors import ProtocolError
 
 SPEC = Path(__file__).resolve().parents[1] / "specs" / "protocol.md"

@@ -10,6 +10,7 @@ import struct
 import numpy as np
 import pytest
 from bipform.agents.peer import wire
+from bipform.agents.peer.keyring import RunKeyRing
 from bipform.agents.peer.keys import RunKeys, validate_run_id
 from bipform.agents.peer.wire import (
     FLAG_REPEAT,
@@ -26,7 +27,6 @@ from bipform.agents.peer.wire import (
     secret_from_hex,
 )
 
-from bipform.agents.peer.keyring import RunKeyRing
 from bipform.errors import ProtocolError
 
 SECRET = bytes(range(32))

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bipform.agents.peer.keyring import JoinKeyRing, ProcessKey, RunKeyRing, process_secret
 from bipform.agents.control.design import design
 from bipform.agents.control.laws import agent_configs
+from bipform.agents.peer.keyring import JoinKeyRing, ProcessKey, RunKeyRing, process_secret
 from bipform.agents.peer.keys import RunKeys
 from bipform.agents.peer.wire import Kind, Signer
 from bipform.orchestrator.transport import LocalTransport, RunSetup
@@ -540,7 +540,9 @@ def test_controller_failure_in_a_peer_names_agent_and_step(monkeypatch):
 
     def host() -> None:
         wait_until(lambda: tr.endpoints, 10, "the orchestrator's endpoint")
-        key = ProcessKey(run, "agents/1,2,3,4,5,6", process_secret(SECRET, run, "agents/1,2,3,4,5,6"))
+        key = ProcessKey(
+            run, "agents/1,2,3,4,5,6", process_secret(SECRET, run, "agents/1,2,3,4,5,6")
+        )
         proc = runtime.PeerProcess(
             run, range(1, 7), key, config=peer_config(tr.endpoints), log=lines.append
         )

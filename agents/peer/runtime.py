@@ -1106,6 +1106,8 @@ class PeerProcess:
         return out
 
     def _publish_eta(self, h: _Hosted, k: int, eta: np.ndarray, flags: int = 0) -> None:
+        if not h.eta_out.receivers:
+            return  # no out-neighbour: nobody could check it (protocol v2 puts no such ETA)
         if flags:
             data = self.signer.floats(Kind.ETA, h.i, h.i, k, eta, flags=flags)
         else:

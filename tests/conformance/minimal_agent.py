@@ -500,7 +500,8 @@ class MinimalAgent:
                 eta = self._guard(pub_u, ctl.observe, k, have)
                 del etas[k]
                 u_sent = False
-                pub_eta.put(w.floats(ETA, i, i, k + 1, eta, receivers=self.out))
+                if self.out:  # section 10: no out-neighbour, no ETA
+                    pub_eta.put(w.floats(ETA, i, i, k + 1, eta, receivers=self.out))
 
         while True:
             now = time.monotonic()
@@ -511,7 +512,7 @@ class MinimalAgent:
                 )
             if not started:
                 if now >= next_hello:
-                    if ctl.k == 0:
+                    if ctl.k == 0 and self.out:
                         pub_eta.put(
                             w.floats(ETA, i, i, 0, ctl.eta, receivers=self.out, flags=FLAG_REPEAT)
                         )

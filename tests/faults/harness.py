@@ -127,16 +127,30 @@ class Intruder:
     """The intruder process, driven by JSON lines on its stdin / stdout."""
 
     def __init__(
-        self, mode: str, run_id: str, secret: bytes, capture: str | None, replay: str | None
+        self,
+        mode: str,
+        run_id: str,
+        secret: bytes,
+        capture: str | None,
+        replay: str | None,
+        configs: Sequence[Any] = (),
     ) -> None:
         env = dict(os.environ)
         env.pop("BIPFORM_SECRET", None)
-        if mode == "insider":  # holds agent 2's process key (what a compromised agent has)
-            from bipform.agents.peer.keyring import ProcessKey, process_secret
+        if mode == "insider":  # agent 2's keys: what its CONFIG hands a compromised agent 2
+            from bipform.agents.peer.keyring import RunKeyRing
 
-            label = "agents/2"
-            key = ProcessKey(run_id, label, process_secret(secret, run_id, label))
-            env["BIPFORM_SECRET"] = key.to_text()
+            out: dict[int, list[int]] = {}
+            for c in configs:
+                for j in c.neighbours:
+                    out.setdefault(int(j), []).append(c.i)
+            ring = RunKeyRing(secret, run_id, out=out)
+            env["BIPFORM_INSIDER_KEYS"] = json.dumps(
+                {
+                    "keys": {ch: k.hex() for ch, k in ring.agent_keys(2).items()},
+                    "out": {"2": list(ring.out.get(2, ()))},
+                }
+            )
         argv = [sys.executable, str(INTRUDER), "--mode", mode, "--run", run_id]
         if capture:
             argv += ["--capture", capture]
@@ -427,8 +441,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     run_id = args.run_id or new_run_id("faults")
     secret = bytes.fromhex(args.secret) if args.secret else os.urandom(32)
     status = Status(args.status)
+    from bipform.agents.control.laws import agent_configs
+
     intruder = (
-        Intruder(args.intruder, run_id, secret, args.capture, args.replay)
+        Intruder(args.intruder, run_id, secret, args.capture, args.replay, agent_configs(sc, dsg))
         if args.intruder
         else None
     )

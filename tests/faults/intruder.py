@@ -6,9 +6,9 @@
 It opens its own Zenoh session (peer, 127.0.0.1, multicast scouting off) to the run's
 endpoint, meshes with every peer of the run, subscribes to ``bipform/<run>/**`` (remote
 origin only) and captures the genuine ETA / U / MEAS messages it sees. It holds no key of
-the run, except in ``insider`` mode (``BIPFORM_SECRET``: the key file of process
-``agents/2``: it joins as agent 2 and so holds agent 2's keys, protocol v2). Commands (one
-JSON object per line, one JSON reply per command):
+the run, except in ``insider`` mode (``BIPFORM_INSIDER_KEYS``: the keys agent 2's CONFIG
+hands a compromised agent 2 process, protocol v2: its links and its channel, never the
+run's secret). Commands (one JSON object per line, one JSON reply per command):
 
 ``connect``       endpoints, peers (how many sessions to mesh with), keys {key: receivers},
                   ids {key: [receiver ids]}, sizes {h, u: {i: floats}, meas: {i: floats}}
@@ -62,16 +62,9 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from bipform.agents.peer.keyring import (
-    JoinKeyRing,
-    PeerKeyRing,
-    ProcessKey,
-    RunKeyRing,
-    join_key,
-)
+from bipform.agents.peer.keyring import PeerKeyRing, RunKeyRing
 from bipform.agents.peer.keys import RunKeys
 from bipform.agents.peer.runtime import make_zenoh_config
-from bipform.agents.peer.sealing import open_keys
 from bipform.agents.peer.wire import (
     ENTRY_SIZE,
     HEADER_SIZE,
@@ -79,7 +72,6 @@ from bipform.agents.peer.wire import (
     VERSION,
     Kind,
     Signer,
-    Verifier,
     run_tag,
 )
 
@@ -113,11 +105,16 @@ class Intruder:
         self.dup_puts: dict[str, int] = {}
         self._q: queue.Queue = queue.Queue()
         self._keep: list[Any] = []
-        text = os.environ.get("BIPFORM_SECRET")
-        self.key = ProcessKey.from_text(text) if text else None
-        if mode == "insider" and self.key is None:
-            raise SystemExit("intruder: insider mode needs BIPFORM_SECRET (agents/2's key)")
-        self.ring = PeerKeyRing()  # insider: agent 2's keys, from its CONFIG
+        self.ring = PeerKeyRing()  # insider: agent 2's keys, as its CONFIG hands them
+        text = os.environ.get("BIPFORM_INSIDER_KEYS")
+        if mode == "insider":
+            if not text:
+                raise SystemExit("intruder: insider mode needs BIPFORM_INSIDER_KEYS")
+            got = json.loads(text)
+            self.ring.add(
+                {ch: bytes.fromhex(k) for ch, k in got["keys"].items()},
+                out={int(j): v for j, v in got["out"].items()},
+            )
         self.ids: dict[str, list[int]] = {}
         self.squat_queries = 0
         self._worker = threading.Thread(target=self._work, daemon=True)
@@ -162,42 +159,7 @@ class Intruder:
             20,
             "the subscribers of the run's keys",
         )
-        if self.mode == "insider":
-            self._join_as(2)
         return {"event": "ready", "peers": len(list(s.info.peers_zid()))}
-
-    def _join_as(self, i: int) -> None:
-        """Ask the orchestrator for agent i's configuration with agent i's process key: what
-        a compromised agent process holds (its keys, never the run's)."""
-        assert self.key is not None and self.session is not None
-        ring = JoinKeyRing(join_key(self.key.secret, self.run_id))
-        join = Signer(ring, self.run_id).json(
-            Kind.JOIN,
-            i,
-            i,
-            0,
-            {"agent": i, "agents": [i], "process": self.key.process, "protocol": VERSION},
-        )
-        for _ in range(50):
-            for reply in self.session.get(
-                self.keys.config(i),
-                payload=join,
-                timeout=5.0,
-                consolidation=zenoh.ConsolidationMode.NONE,
-            ):
-                if reply.ok is None:
-                    continue
-                msg = Verifier(ring, self.run_id, me=i).verify(
-                    reply.ok.payload.to_bytes(), kinds=Kind.CONFIG, sender=0, subject=i
-                )
-                if msg is not None and msg.obj is not None and "keys" in msg.obj:
-                    keys, out = open_keys(
-                        self.key.secret, self.run_id, i, msg.obj["keys"], who="intruder"
-                    )
-                    self.ring.add(keys, out=out)
-                    return
-            time.sleep(0.1)
-        raise RuntimeError(f"intruder: no configuration of agent {i}")
 
     def _work(self) -> None:
         while True:
