@@ -19,10 +19,10 @@ U is in). ``bare signed``: the same loop, every step message built by the runtim
 ``FloatEncoder`` and checked by its ``FloatStream`` (HMAC-SHA256, run tag, step window)
 on every receiver, the orchestrator included, with protocol v2's keys: one key per link and
 agent channel, one MAC per receiver (an eta_j carries a MAC for each out-neighbour of j,
-each receiver checks its own); still no law, plant or log: the floor of a signed lock-step. ``transport``: ``ZenohTransport.exchange`` with the
-real agent runtime (signed, verified messages, the control law), fed fixed r and x (no
-plant, no log). Each repetition starts fresh processes, runs ``--warmup`` steps, then
-times ``--steps`` steps; the rows' repetitions are interleaved and each row reports its median
+each receiver checks its own); still no law, plant or log: the floor of a signed lock-step.
+``transport``: ``ZenohTransport.exchange`` with the real agent runtime (signed, verified
+messages, the control law), fed fixed r and x (no plant, no log). Each repetition starts
+fresh processes, runs ``--warmup`` steps, then times ``--steps`` steps; the rows' repetitions are interleaved and each row reports its median
 steps/s. ``--agents N`` uses a generated N-agent scenario instead of the paper example.
 """
 

@@ -4,8 +4,9 @@ Every key of a run is derived from the run secret S (which never leaves the orch
 :func:`~bipform.agents.peer.wire.hkdf_sha256` with a label that names its use
 (``specs/protocol.md`` section 4)::
 
-    process secret  P_p  = HKDF(S,   "bipform/v2/<run>/process/<p>")  p = "agents/1,2" | "plants/0,6"
-    join key        J_p  = HKDF(P_p, "bipform/v2/<run>/join")          JOIN, CONFIG, PLANT_JOIN, PLANT_CONFIG
+    process secret  P_p  = HKDF(S,   "bipform/v2/<run>/process/<p>")  p: "agents/1,2", "plants/0"
+    join key        J_p  = HKDF(P_p, "bipform/v2/<run>/join")          JOIN, CONFIG, PLANT_JOIN,
+                                                                        PLANT_CONFIG
     seal key        E_p  = HKDF(P_p, "bipform/v2/<run>/seal")          AEAD of the keys in CONFIG
     link key        L_ji = HKDF(S,   "bipform/v2/<run>/link/<j>-><i>") ETA j -> i (j = 0: r)
     agent channel   O_i  = HKDF(S,   "bipform/v2/<run>/orch/<i>")      MEAS, U, READY, STATS, ERROR,

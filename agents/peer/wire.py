@@ -371,8 +371,9 @@ def _macs(
     for r in sorted(set(int(x) for x in to)):
         key = ring.key(_channel(kind, sender, subject, r))
         if key is None:
+            name = getattr(_KINDS.get(kind), "name", kind)
             raise ProtocolError(
-                f"no key to sign {getattr(_KINDS.get(kind), 'name', kind)} of {sender} for receiver {r} "
+                f"no key to sign {name} of {sender} for receiver {r} "
                 f"(channel {_channel(kind, sender, subject, r)})"
             )
         out.append((_U32.pack(r), key))
