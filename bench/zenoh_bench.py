@@ -22,8 +22,8 @@ agent channel, one MAC per receiver (an eta_j carries a MAC for each out-neighbo
 each receiver checks its own); still no law, plant or log: the floor of a signed lock-step.
 ``transport``: ``ZenohTransport.exchange`` with the real agent runtime (signed, verified
 messages, the control law), fed fixed r and x (no plant, no log). Each repetition starts
-fresh processes, runs ``--warmup`` steps, then times ``--steps`` steps; the rows' repetitions are interleaved and each row reports its median
-steps/s. ``--agents N`` uses a generated N-agent scenario instead of the paper example.
+fresh processes, runs ``--warmup`` steps, then times ``--steps`` steps; the rows'
+repetitions are interleaved and each row reports its median steps/s. ``--agents N`` uses a generated N-agent scenario instead of the paper example.
 """
 
 from __future__ import annotations
