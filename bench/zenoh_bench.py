@@ -23,7 +23,8 @@ each receiver checks its own); still no law, plant or log: the floor of a signed
 ``transport``: ``ZenohTransport.exchange`` with the real agent runtime (signed, verified
 messages, the control law), fed fixed r and x (no plant, no log). Each repetition starts
 fresh processes, runs ``--warmup`` steps, then times ``--steps`` steps; the rows'
-repetitions are interleaved and each row reports its median steps/s. ``--agents N`` uses a generated N-agent scenario instead of the paper example.
+repetitions are interleaved and each row reports its median steps/s. ``--agents N`` uses a
+generated N-agent scenario instead of the paper example.
 """
 
 from __future__ import annotations
