@@ -222,4 +222,10 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
 
 
 if __name__ == "__main__":
-    sys.exit(agent_main(prog="python -m bipform.agents.peer.main"))
+    code = agent_main(prog="python -m bipform.agents.peer.main")
+    # the session is closed and every output flushed: skip the interpreter's teardown, where
+    # zenoh's runtime can take seconds (measured up to 2 s), longer than an orchestrator's
+    # grace after stop
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
