@@ -6,9 +6,12 @@
                                                  [--inject delay=MS,jitter=MS,...]
     python -m bipform.agents.peer.main ...       (the same)
 
-The agent needs only the run id, an endpoint and the run's secret: it fetches its
-configuration from the orchestrator. The secret is hex, from ``--key-file F`` or the
-environment variable ``BIPFORM_SECRET``. Connection flags follow zenoh-python's examples;
+The agent needs only the run id, an endpoint and its process's key: it fetches its
+configuration (and the keys of its links, sealed) from the orchestrator. The key is the key
+file ``bipform run`` prints next to the command (``--key-file F``; JSON, protocol 2: the
+process's own secret, never the run's), or its text read whole from an inherited file
+descriptor (``--key-fd N``, how ``bipform run`` hands it to the agents it spawns), or from
+the environment variable ``BIPFORM_SECRET``. Connection flags follow zenoh-python's examples;
 without ``-c`` the session is a peer with multicast scouting off, listening on an ephemeral
 port on loopback when every ``--connect`` endpoint is loopback (all interfaces otherwise).
 

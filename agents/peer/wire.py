@@ -1,28 +1,33 @@
-"""bipform wire protocol, version 1: every message of a run, authenticated.
+"""bipform wire protocol, version 2: every message of a run, authenticated per receiver.
 
-Byte layout
------------
-All integers little endian. One message is ``header (36 B) | payload (L B) | tag (32 B)``:
+Byte layout (``specs/protocol.md`` section 5)
+---------------------------------------------
+All integers little endian. One message is ``header (36 B) | payload (L B) | T MAC
+entries (36 B each)``:
 
 ======  =====  ======  ==================================================================
 offset  size   type    field
 ======  =====  ======  ==================================================================
 0       4      bytes   magic ``b"BIPF"``
-4       1      u8      protocol version, 1
+4       1      u8      protocol version, 2
 5       1      u8      kind (table below)
 6       2      u16     flags; bit 0 = REPEAT (a retransmission, see below); others 0
 8       4      u32     sender: node id of the author (0 = orchestrator / leader)
 12      4      u32     subject: node id whose key the message belongs to
-16      8      u64     k: the step (CONTROL / STATS: a sequence number)
+16      8      u64     k: the step (CONTROL / STATS / BEAT: a sequence number)
 24      8      bytes   run tag: ``SHA-256(run_id as ASCII)[:8]``
 32      4      u32     L, payload length in bytes
 36      L      bytes   payload: ``L / 8`` float64 (little endian) or a UTF-8 JSON object
-36+L    32     bytes   ``HMAC-SHA256(run_key, bytes[0 : 36+L])``
+36+L    36 T   bytes   per receiver r (ascending): ``r`` as u32 | ``HMAC-SHA256(key, bytes[0 : 36+L])``
 ======  =====  ======  ==================================================================
 
-``run_key = HMAC-SHA256(secret, b"bipform/v1/" + run_id)``: one key per run, derived from the
-shared secret (>= 16 bytes; handed to agents as hex in ``BIPFORM_SECRET`` or a key file).
-Only the first 5 bytes (magic, version) are fixed across protocol versions.
+The key of each entry is that of the channel between the sender and r (:func:`channel_of`;
+``link/<j>-><i>`` for ETA, ``orch/<i>`` between the orchestrator and agent i, ``fmu/<p>``
+for plant hosting, the process's join key for JOIN / CONFIG), derived from the run secret
+with :func:`hkdf_sha256` (:mod:`bipform.agents.peer.keyring`), so a peer can sign only as
+itself. Receivers ``>= FMU_BASE`` (2^31) are plant hosts. Signers and verifiers take a key
+ring (``key(channel)``, ``receivers(kind, sender, subject)``). Only the first 5 bytes (magic,
+version) are fixed across protocol versions.
 
 Kinds (key expressions: :mod:`bipform.agents.peer.keys`)
 
@@ -38,10 +43,10 @@ Kinds (key expressions: :mod:`bipform.agents.peer.keys`)
 7   CONTROL   ``control``                   0 / 0           JSON     sequence number
 8   STATS     ``agent/<i>/u``               i / i           JSON     the requesting CONTROL's k
 9   ERROR     ``agent/<i>/u``               i / i           JSON     the step that failed
+20  BEAT      ``agent/<i>/u``               i / i           JSON     sequence number (liveness)
 ==  ========  ============================  ==============  =======  ===========================
 
-Plant hosting (kinds 10-19; additions to version 1 that change nothing above: an agent never
-subscribes to their keys, and an older receiver drops them as ``wrong_kind``). A plant host
+Plant hosting (kinds 10-19; an agent never subscribes to their keys). A plant host
 (``bipform plant-host``, :mod:`bipform.orchestrator.plants.host`) serves FMUs of participants
 p (0 = the leader, i = follower i) to the orchestrator's
 :class:`~bipform.orchestrator.plants.host.RemotePlant`:
@@ -76,9 +81,9 @@ the inputs u (m values, or none: inputs unchanged):
 JSON payloads of plant hosting:
 
 - PLANT_JOIN ``{"participants": {name: {"sha256": hex, "fmu": file name}}, "host": label,
-  "pid", "protocol": 1}``
+  "process": label, "pid", "protocol": 2}``
 - PLANT_CONFIG ``{"plants": {name: {"index": p, "inputs", "outputs", "states", "sizes",
-  "Ts", "start_values", "has_feedthrough"}}, "run", "protocol": 1, "timeout": s}``: what
+  "Ts", "start_values", "has_feedthrough"}}, "run", "protocol": 2, "timeout": s, "keys"}``: what
   :class:`~bipform.orchestrator.plants.fmu.FmuPlant` needs; an unknown participant or an FMU whose
   SHA-256 differs from the orchestrator's is refused with a Zenoh error reply naming both.
 - PLANT_INIT ``{"step": 0}`` -> PLANT_INFO ``{"participant", "host", "pid", "sha256", "fmi"}``
@@ -88,9 +93,11 @@ JSON payloads of plant hosting:
 
 JSON payloads (UTF-8, no NaN / Infinity):
 
-- JOIN ``{"agent": i, "agents": [ids hosted by the process], "pid", "host", "protocol": 1}``
-- CONFIG ``{"config": AgentConfig.to_json(), "run": run_id, "protocol": 1, "timeout": s}``
-  (floats in JSON round-trip exactly, so the agent's matrices are bit-identical)
+- JOIN ``{"agent": i, "agents": [ids hosted by the process], "process": label, "pid",
+  "host", "protocol": 2}``
+- CONFIG ``{"config": AgentConfig.to_json(), "run": run_id, "protocol": 2, "timeout": s,
+  "keys": sealed}`` (floats in JSON round-trip exactly, so the agent's matrices are
+  bit-identical; ``keys``: :mod:`bipform.agents.peer.sealing`)
 - READY ``{"agents": [...], "pid"}``; STATS ``{"agents": {"<i>": counts}, "process": counts,
   "pid"}`` (counts as returned by :meth:`Verifier.counts`); ERROR ``{"error": text, "step": k}``
 - CONTROL ``{"cmd": "probe" | "start" | "stats" | "stop" | "abort", "reason": text}``
@@ -101,22 +108,23 @@ empty at k = 0). ETA payload: ``h`` floats.
 
 Verification
 ------------
-Each receiver owns a :class:`Verifier` (per run key). Checks, in this order (the first failure
-drops the message and counts it under its reason): size >= 68 B and magic (``malformed``);
-version (``version``); L = size - 68 (``malformed``); run tag (``foreign_run``); MAC
-(``bad_mac``); flags (``malformed``); kind (``wrong_kind``); sender and subject
+Each receiver owns a :class:`Verifier` (per receiver id). Checks, in this order (the first failure
+drops the message and counts it under its reason): size >= 6 B and magic (``malformed``);
+version (``version``); size >= 72 B and whole MAC entries after L bytes (``malformed``); run
+tag (``foreign_run``); this receiver's entry and its MAC (``bad_mac``); flags (``malformed``); kind (``wrong_kind``); sender and subject
 (``wrong_sender``); payload (``malformed``); k (``future``, ``stale``, ``duplicate``).
 
 =================  ================================================================
 reason             when
 =================  ================================================================
-``malformed``      shorter than 68 B, wrong magic, L disagrees with the length, unknown
+``malformed``      shorter than 72 B, wrong magic, L disagrees with the length, unknown
                    flag bits, float payload not a multiple of 8 B, wrong number of
                    floats, NaN or infinity, JSON that is not an object
-``version``        version byte is not 1 (at a join this raises :class:`ProtocolError`
+``version``        version byte is not 2 (at a join this raises :class:`ProtocolError`
                    naming both versions instead)
 ``foreign_run``    run tag is not this run's
-``bad_mac``        tag does not verify (wrong secret, any byte changed)
+``bad_mac``        no entry for this receiver, no key of its channel, or its MAC does not
+                   verify (wrong key, any byte changed, signed by someone else)
 ``wrong_kind``     kind not expected on the key it arrived on
 ``wrong_sender``   sender or subject is not the one the key belongs to
 ``future``         k beyond the receiver's window
