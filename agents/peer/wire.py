@@ -18,7 +18,7 @@ offset  size   type    field
 24      8      bytes   run tag: ``SHA-256(run_id as ASCII)[:8]``
 32      4      u32     L, payload length in bytes
 36      L      bytes   payload: ``L / 8`` float64 (little endian) or a UTF-8 JSON object
-36+L    36 T   bytes   per receiver r (ascending): ``r`` as u32 | ``HMAC-SHA256(key, bytes[0 : 36+L])``
+36+L    36 T   bytes   per receiver r (ascending): ``r`` (u32) | ``HMAC-SHA256(key, bytes[:36+L])``
 ======  =====  ======  ==================================================================
 
 The key of each entry is that of the channel between the sender and r (:func:`channel_of`;
@@ -111,8 +111,8 @@ Verification
 Each receiver owns a :class:`Verifier` (per receiver id). Checks, in this order (the first failure
 drops the message and counts it under its reason): size >= 6 B and magic (``malformed``);
 version (``version``); size >= 72 B and whole MAC entries after L bytes (``malformed``); run
-tag (``foreign_run``); this receiver's entry and its MAC (``bad_mac``); flags (``malformed``); kind (``wrong_kind``); sender and subject
-(``wrong_sender``); payload (``malformed``); k (``future``, ``stale``, ``duplicate``).
+tag (``foreign_run``); this receiver's entry and its MAC (``bad_mac``); flags
+(``malformed``); kind (``wrong_kind``); sender and subject (``wrong_sender``); payload (``malformed``); k (``future``, ``stale``, ``duplicate``).
 
 =================  ================================================================
 reason             when
