@@ -112,7 +112,8 @@ Each receiver owns a :class:`Verifier` (per receiver id). Checks, in this order 
 drops the message and counts it under its reason): size >= 6 B and magic (``malformed``);
 version (``version``); size >= 72 B and whole MAC entries after L bytes (``malformed``); run
 tag (``foreign_run``); this receiver's entry and its MAC (``bad_mac``); flags
-(``malformed``); kind (``wrong_kind``); sender and subject (``wrong_sender``); payload (``malformed``); k (``future``, ``stale``, ``duplicate``).
+(``malformed``); kind (``wrong_kind``); sender and subject (``wrong_sender``); payload
+(``malformed``); k (``future``, ``stale``, ``duplicate``).
 
 =================  ================================================================
 reason             when
