@@ -273,6 +273,8 @@ class PlantHost:
     join_timeout : seconds to wait for the orchestrator and the configuration.
     host_name : how the orchestrator's messages name this host (default: the host name).
     log : where progress lines go (default: stderr).
+    alive_timeout : seconds without a signed message of the orchestrator (CONTROL beats, calls)
+        after which it counts as gone, whatever its liveliness token says.
     """
 
     def __init__(
@@ -285,6 +287,7 @@ class PlantHost:
         join_timeout: float = 60.0,
         host_name: str | None = None,
         log: Callable[[str], None] | None = None,
+        alive_timeout: float = 2.0,
     ) -> None:
         from ...fmus.builder import fmu_sha256
 
@@ -309,6 +312,9 @@ class PlantHost:
         first = FMU_BASE + min(key.ids)
         self.verifier = Verifier(self.ring, run_id, me=first, role="plant host")
         self._join_ring = JoinKeyRing(join_key(key.secret, run_id))
+        self.alive_timeout = float(alive_timeout)
+        self._orch_seen = time.monotonic()
+        self.forged_replies = 0
         self._config = config
         self.join_timeout = float(join_timeout)
         self.host_name = host_name or socket.gethostname()
@@ -455,12 +461,20 @@ class PlantHost:
         def on_done() -> None:
             q.put((_EV_REPLY_DONE, 0, b""))
 
+        last_error = ""
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
+                forged = (
+                    f"; {self.forged_replies} forged or unauthenticated replies rejected "
+                    f"(last: {last_error})"
+                    if self.forged_replies
+                    else ""
+                )
                 raise PeerError(
-                    f"{self.name}: no answer from {self.keys.plant_config} within "
-                    f"{self.join_timeout:g} s (does the run place plants on plant hosts?)"
+                    f"{self.name}: no authentic answer from {self.keys.plant_config} within "
+                    f"{self.join_timeout:g} s (does the run place plants on plant hosts? is "
+                    f"the key file this run's?){forged}"
                 )
             s.get(
                 self.keys.plant_config,
@@ -482,16 +496,19 @@ class PlantHost:
                     break
                 if tag != _EV_REPLY:
                     continue
-                if data[:1] == b"E":
-                    errors.append(data[1:].decode("utf-8", "replace"))
-                    continue
                 body = data[1:]
+                if data[:1] == b"E" and body[:4] != b"BIPF":
+                    # plain text: not authenticated (anyone can answer config/plants)
+                    errors.append("unauthenticated refusal: " + body.decode("utf-8", "replace"))
+                    continue
                 check_version(body, peer="orchestrator", me="plant host")
                 msg = verifier.verify(body, kinds=Kind.PLANT_CONFIG, sender=0, subject=0)
                 verifier.forget(Kind.PLANT_CONFIG, 0, 0)
                 if msg is None or msg.obj is None:
                     errors.append(f"configuration reply rejected ({verifier.last_reason})")
                     continue
+                if "error" in msg.obj:  # a refusal signed with this host's join key
+                    raise PeerError(f"{self.name}: the orchestrator refused it: {msg.obj['error']}")
                 try:
                     keys, _ = open_keys(
                         self.process_key.secret, self.keys.run_id, 0, msg.obj["keys"], who=self.name
@@ -504,16 +521,27 @@ class PlantHost:
                     raise ProtocolError(f"{self.name}: unusable configuration: {msg.obj!r}")
                 plants = got
             if plants is not None:
+                self._orch_seen = time.monotonic()
                 return plants
             if errors:
-                raise PeerError(f"{self.name}: the orchestrator refused it: {errors[0]}")
-            time.sleep(0.05)  # no queryable answered yet
+                self.forged_replies += len(errors)
+                last_error = errors[-1]
+            time.sleep(0.05)  # no authentic answer yet: ask again until the join timeout
 
     # -- serving -----------------------------------------------------------------------------
     def _loop(self) -> int:
         while True:
-            ev = self._get(None)
-            assert ev is not None
+            silent = self._orch_seen + self.alive_timeout
+            ev = self._get(silent)
+            if ev is None:
+                self.exit_reason = (
+                    f"orchestrator of run {self.keys.run_id} silent for "
+                    f"{time.monotonic() - self._orch_seen:.1f} s: no signed message within "
+                    f"{self.alive_timeout:g} s (its liveliness token is someone else's: a "
+                    "forged token)"
+                )
+                self._log(f"error: bipform {self.name}: {self.exit_reason}")
+                return EXIT_ERROR
             tag, val, data = ev
             if tag == _EV_CALL:
                 srv = self._by_index.get(val)
@@ -525,6 +553,8 @@ class PlantHost:
                         return EXIT_ERROR if self.failures else EXIT_OK
             elif tag == _EV_CTL:
                 msg = self.verifier.verify(data, kinds=Kind.CONTROL, sender=0, subject=0)
+                if msg is not None:
+                    self._orch_seen = time.monotonic()
                 cmd = msg.obj.get("cmd") if msg is not None and msg.obj is not None else None
                 if cmd in ("stop", "abort"):
                     reason = str(msg.obj.get("reason", "")) if msg and msg.obj else ""
@@ -554,6 +584,7 @@ class PlantHost:
         )
         if msg is None:
             return
+        self._orch_seen = time.monotonic()
         srv.last_n = msg.k
         n = msg.k
         kind = msg.kind

@@ -1141,7 +1141,8 @@ class ZenohTransport:
             asked = msg.obj.get("participants")
             host = str(msg.obj.get("host") or "?")
             if not isinstance(asked, dict) or not asked:
-                query.reply_err("plant host join: no participants")
+                refusal = {"error": "plant host join: no participants"}
+                query.reply_err(Signer(ring, self.run_id).json(Kind.PLANT_CONFIG, 0, 0, 0, refusal))
                 return
             problems = []
             plants = {}
@@ -1174,7 +1175,9 @@ class ZenohTransport:
                     continue
                 plants[name] = {"index": rp.index, **rp.settings}
             if problems:
-                query.reply_err("; ".join(problems))
+                # signed with the host's join key: the host can tell it from a forgery
+                refusal = {"error": "; ".join(problems)}
+                query.reply_err(Signer(ring, self.run_id).json(Kind.PLANT_CONFIG, 0, 0, 0, refusal))
                 return
             for name in plants:
                 rp = self._remote[name]
