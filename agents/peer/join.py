@@ -6,10 +6,14 @@ PLANT_JOIN on ``config/plants``), specs/protocol.md sections 4 and 11:
 
 1. :meth:`Joiner.watch`: subscribe to the control key and to the orchestrator's liveliness
    token (with history); :meth:`Joiner.await_orchestrator` waits (bounded) for the token.
-2. :meth:`Joiner.query`: put the signed join payload as a query on the configuration key
-   (each attempt bounded by 5 s), hand every ok reply to ``accept``; an error reply is a
-   refusal (PeerError naming it) unless another reply was accepted; no reply at all: the
-   orchestrator is still coming up, ask again (bounded by the join deadline).
+2. :meth:`Joiner.query`: put the join payload (signed with the process's join key) as a
+   query on the configuration key (each attempt bounded by 5 s) with consolidation off, so
+   every reply arrives: an outsider's queryable can add replies but cannot displace the
+   orchestrator's, which is the one that verifies (specs/protocol.md 9). Every reply that is
+   a bipform message (ok, or an error reply carrying a signed refusal) goes to ``accept``;
+   a plain-text error reply is unauthenticated (anyone's) and counts as forged, like a reply
+   ``accept`` rejects. No authentic reply: ask again until the join deadline, whose error
+   names the forged replies.
 
 The worker reads the peer's event queue through ``get(deadline)``; a signal event raises
 :class:`Interrupted`. Control messages before the configuration are ignored (probes repeat).
@@ -24,6 +28,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from ...errors import PeerError
 from .keys import RunKeys
+from .wire import MAGIC
 
 if TYPE_CHECKING:  # imported zenoh-free: the plant host's module is loaded without a session
     import zenoh
@@ -89,6 +94,7 @@ class Joiner:
         self.get = get
         self.name = name
         self.join_timeout = join_timeout
+        self.forged_replies = 0  # replies of every query that did not verify
 
     def watch(self) -> list[Any]:
         """Subscribe to the control key and the orchestrator's token; the declared objects
@@ -125,28 +131,35 @@ class Joiner:
         deadline: float,
         accept: Callable[[bytes], tuple[T | None, str | None]],
         *,
-        no_answer: str,
-        refused: str,
+        no_answer: Callable[[list[str]], str],
+        on_forged: Callable[[list[str]], None] | None = None,
     ) -> T:
-        """Ask ``key`` with ``payload`` until a reply is accepted.
+        """Ask ``key`` with ``payload`` until a reply is accepted (protocol v2, every reply).
 
-        ``accept(body)`` returns ``(value, None)`` for an accepted reply, ``(None, reason)``
-        for a rejected one (it may raise, e.g. ProtocolError). ``no_answer``: the PeerError
-        text when the deadline passes without an answer; ``refused``: its prefix when every
-        reply was an error (the first error follows)."""
+        ``accept(body)`` returns ``(value, None)`` for an authentic reply, ``(None, reason)``
+        for one that does not verify (counted as forged); it raises for an authentic refusal
+        (PeerError) or an unusable configuration (ProtocolError). Replies after the accepted
+        one in the same round are ignored. ``no_answer(forged)``: the PeerError text when
+        the deadline passes, given this query's forged replies (reasons, oldest first);
+        ``on_forged(forged)``: called after every round that saw forged replies (so far).
+        :attr:`forged_replies` counts the forged replies of every query of this joiner."""
+        import zenoh
+
         from .session import reply_callback
 
+        forged: list[str] = []
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise PeerError(no_answer)
+                raise PeerError(no_answer(forged))
             self.session.get(
                 key,
                 reply_callback(self.q, EV_REPLY, EV_REPLY_DONE),
                 payload=payload,
                 timeout=min(remaining, _QUERY_TIMEOUT),
+                consolidation=zenoh.ConsolidationMode.NONE,
             )
-            errors: list[str] = []
+            seen = len(forged)
             got: T | None = None
             while True:
                 ev = self.get(deadline + 1.0)
@@ -157,18 +170,23 @@ class Joiner:
                     raise Interrupted(val)
                 if tag == EV_REPLY_DONE:
                     break
-                if tag != EV_REPLY:
+                if tag != EV_REPLY or got is not None:
                     continue
-                if data[:1] == b"E":
-                    errors.append(data[1:].decode("utf-8", "replace"))
+                body = data[1:]
+                if data[:1] == b"E" and body[: len(MAGIC)] != MAGIC:
+                    # plain text: a v1 orchestrator's refusal, or anyone's; not authenticated
+                    forged.append(f"unauthenticated refusal: {body.decode('utf-8', 'replace')}")
                     continue
-                value, reason = accept(data[1:])
+                value, reason = accept(body)
                 if value is None:
-                    errors.append(reason or "reply rejected")
+                    forged.append(reason or "reply rejected")
                 else:
                     got = value
+            self.forged_replies += len(forged) - seen
+            if forged and on_forged is not None:
+                on_forged(forged)
             if got is not None:
                 return got
-            if errors:
-                raise PeerError(f"{refused}: {errors[0]}")
-            time.sleep(_RETRY_PAUSE)  # no queryable answered yet: still coming up
+            # no authentic reply yet: the orchestrator is still coming up (or someone else
+            # answered): ask again
+            time.sleep(_RETRY_PAUSE)

@@ -66,8 +66,10 @@ from ...agents.peer.cli_common import (
     zenoh_config_from_args,
 )
 from ...agents.peer.join import EV_ALIVE, EV_CTL, EV_SIGNAL, Interrupted, Joiner
+from ...agents.peer.keyring import JoinKeyRing, PeerKeyRing, ProcessKey, join_key
 from ...agents.peer.keys import RunKeys, validate_run_id
-from ...agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version
+from ...agents.peer.sealing import open_keys
+from ...agents.peer.wire import FMU_BASE, VERSION, Kind, Signer, Verifier, check_version
 from ...errors import BipformError, ParticipantError, PeerError, ProtocolError
 
 if TYPE_CHECKING:
@@ -266,23 +268,27 @@ class PlantHost:
     ----------
     run_id : the run to join.
     fmus : ``[(participant name, FMU path), ...]``.
-    secret : the run's shared secret (>= 16 bytes).
+    key : this host's key (:class:`~bipform.agents.peer.keyring.ProcessKey`, process
+        ``plants/<p>,...``); the orchestrator hands it its participants' keys, sealed.
     config : the Zenoh config (see :func:`bipform.agents.peer.session.make_zenoh_config`).
     join_timeout : seconds to wait for the orchestrator and the configuration.
     host_name : how the orchestrator's messages name this host (default: the host name).
     log : where progress lines go (default: stderr).
+    alive_timeout : seconds without a signed message of the orchestrator (CONTROL beats, calls)
+        after which it counts as gone, whatever its liveliness token says.
     """
 
     def __init__(
         self,
         run_id: str,
         fmus: Sequence[tuple[str, str | os.PathLike[str]]],
-        secret: bytes,
+        key: ProcessKey,
         *,
         config: zenoh.Config,
         join_timeout: float = 60.0,
         host_name: str | None = None,
         log: Callable[[str], None] | None = None,
+        alive_timeout: float = 2.0,
     ) -> None:
         from ...fmus.builder import fmu_sha256
 
@@ -298,9 +304,18 @@ class PlantHost:
             if not p.is_file():
                 raise BipformError(f"participant {name}: FMU file not found: {p}")
             self._served.append(_Served(name=name, path=p, sha256=fmu_sha256(p)))
-        self.signer = Signer(secret, run_id)
-        self.verifier = Verifier(secret, run_id, role="plant host")
-        self._secret = secret
+        if key.role != "plants":
+            raise BipformError(f"key: the key of process {key.process!r} is not a plant host's")
+        key.check_run(run_id)
+        self.process_key = key
+        self.ring = PeerKeyRing()
+        self.signer = Signer(self.ring, run_id)
+        first = FMU_BASE + min(key.ids)
+        self.verifier = Verifier(self.ring, run_id, me=first, role="plant host")
+        self._join_ring = JoinKeyRing(join_key(key.secret, run_id))
+        self.alive_timeout = float(alive_timeout)
+        self._orch_seen = time.monotonic()
+        self.forged_replies = 0
         self._config = config
         self.join_timeout = float(join_timeout)
         self.host_name = host_name or socket.gethostname()
@@ -401,7 +416,7 @@ class PlantHost:
         )
 
     def _fetch_config(self, joiner: Joiner, deadline: float) -> dict[str, dict[str, Any]]:
-        join = self.signer.json(
+        join = Signer(self._join_ring, self.keys.run_id).json(
             Kind.PLANT_JOIN,
             0,
             0,
@@ -411,37 +426,70 @@ class PlantHost:
                     srv.name: {"sha256": srv.sha256, "fmu": srv.path.name} for srv in self._served
                 },
                 "host": self.host_name,
+                "process": self.process_key.process,
                 "pid": os.getpid(),
                 "protocol": VERSION,
             },
         )
-        verifier = Verifier(self._secret, self.keys.run_id, role="plant host")
+        # every reply counts (Joiner.query: consolidation off); only the orchestrator's
+        # verifies, with this host's join key
+        verifier = Verifier(self._join_ring, self.keys.run_id, me=FMU_BASE, role="plant host")
 
         def accept(body: bytes) -> tuple[dict[str, dict[str, Any]] | None, str | None]:
             check_version(body, peer="orchestrator", me="plant host")
             msg = verifier.verify(body, kinds=Kind.PLANT_CONFIG, sender=0, subject=0)
+            verifier.forget(Kind.PLANT_CONFIG, 0, 0)  # every reply has k = 0
             if msg is None or msg.obj is None:
                 return None, f"configuration reply rejected ({verifier.last_reason})"
+            if "error" in msg.obj:  # a refusal signed with this host's join key
+                raise PeerError(f"{self.name}: the orchestrator refused it: {msg.obj['error']}")
+            try:
+                keys, _ = open_keys(
+                    self.process_key.secret, self.keys.run_id, 0, msg.obj["keys"], who=self.name
+                )
+            except (KeyError, TypeError) as exc:
+                raise ProtocolError(f"{self.name}: unusable configuration: {exc!r}") from exc
             got = msg.obj.get("plants")
             if not isinstance(got, dict) or any(srv.name not in got for srv in self._served):
                 raise ProtocolError(f"{self.name}: unusable configuration: {msg.obj!r}")
+            self.ring.add(keys)
             return got, None
 
-        return joiner.query(
-            self.keys.plant_config,
-            join,
-            deadline,
-            accept,
-            no_answer=f"{self.name}: no answer from {self.keys.plant_config} within "
-            f"{self.join_timeout:g} s (does the run place plants on plant hosts?)",
-            refused=f"{self.name}: the orchestrator refused it",
-        )
+        def no_answer(forged: list[str]) -> str:
+            detail = (
+                f"; {len(forged)} forged or unauthenticated replies rejected (last: {forged[-1]})"
+                if forged
+                else ""
+            )
+            return (
+                f"{self.name}: no authentic answer from {self.keys.plant_config} within "
+                f"{self.join_timeout:g} s (does the run place plants on plant hosts? is "
+                f"the key file this run's?){detail}"
+            )
+
+        try:
+            plants = joiner.query(
+                self.keys.plant_config, join, deadline, accept, no_answer=no_answer
+            )
+        finally:
+            self.forged_replies = joiner.forged_replies
+        self._orch_seen = time.monotonic()
+        return plants
 
     # -- serving -----------------------------------------------------------------------------
     def _loop(self) -> int:
         while True:
-            ev = self._get(None)
-            assert ev is not None
+            silent = self._orch_seen + self.alive_timeout
+            ev = self._get(silent)
+            if ev is None:
+                self.exit_reason = (
+                    f"orchestrator of run {self.keys.run_id} silent for "
+                    f"{time.monotonic() - self._orch_seen:.1f} s: no signed message within "
+                    f"{self.alive_timeout:g} s (its liveliness token is someone else's: a "
+                    "forged token)"
+                )
+                self._log(f"error: bipform {self.name}: {self.exit_reason}")
+                return EXIT_ERROR
             tag, val, data = ev
             if tag == _EV_CALL:
                 srv = self._by_index.get(val)
@@ -453,6 +501,8 @@ class PlantHost:
                         return EXIT_ERROR if self.failures else EXIT_OK
             elif tag == EV_CTL:
                 msg = self.verifier.verify(data, kinds=Kind.CONTROL, sender=0, subject=0)
+                if msg is not None:
+                    self._orch_seen = time.monotonic()
                 cmd = msg.obj.get("cmd") if msg is not None and msg.obj is not None else None
                 if cmd in ("stop", "abort"):
                     reason = str(msg.obj.get("reason", "")) if msg and msg.obj else ""
@@ -472,10 +522,17 @@ class PlantHost:
     def _on_call(self, srv: _Served, data: bytes) -> None:
         nxt = srv.last_n + 1  # calls are sequential: only the next number is accepted
         msg = self.verifier.verify(
-            data, kinds=_CALLS, sender=0, subject=srv.index, min_k=nxt, max_k=nxt
+            data,
+            kinds=_CALLS,
+            sender=0,
+            subject=srv.index,
+            min_k=nxt,
+            max_k=nxt,
+            me=FMU_BASE + srv.index,
         )
         if msg is None:
             return
+        self._orch_seen = time.monotonic()
         srv.last_n = msg.k
         n = msg.k
         kind = msg.kind
@@ -615,7 +672,7 @@ def build_parser(prog: str = "bipform plant-host") -> argparse.ArgumentParser:
         "--key-file",
         default=None,
         metavar="F",
-        help="file holding the run secret as hex (default: $BIPFORM_SECRET)",
+        help="this host's key file (written by bipform run; holds no run secret)",
     )
     p.add_argument(
         "--join-timeout",
@@ -637,7 +694,7 @@ def build_parser(prog: str = "bipform plant-host") -> argparse.ArgumentParser:
 
 def plant_host_main(argv: Sequence[str] | None = None, *, prog: str = "bipform plant-host") -> int:
     """Parse ``argv`` and serve the FMUs until the run ends; return the exit status."""
-    from ...agents.peer.main import load_secret
+    from ...agents.peer.main import load_process_key
 
     parser = build_parser(prog)
     try:
@@ -654,7 +711,7 @@ def plant_host_main(argv: Sequence[str] | None = None, *, prog: str = "bipform p
         if args.join_timeout <= 0:
             raise ValueError("--join-timeout: expected a positive number of seconds")
         require_endpoint(args)
-        secret = load_secret(args.key_file)
+        secret = load_process_key(args.key_file)
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2

@@ -6,8 +6,10 @@ when every agent has sent one; the worker verifies them all (a forged or wrong o
 counted and waited past). Every other message goes onto the transport's queue, handled by
 ``on_other`` (READY, STATS, ERROR, late U) and ``idle`` (queries, liveliness, plants).
 A missing U(k) raises TransportTimeout naming the agent, its key and k (bounded by the step
-timeout); ``poll`` (the children, every 250 ms) raises when a process exited. Replies come
-back in agent order.
+timeout); ``poll`` (the children, every 250 ms) raises when a process exited and ``check``
+(every 250 ms too, even while beats keep the queue busy) when an agent whose U(k) is missing
+fell silent (:class:`.liveness.Silence`). ``saw(slot)`` hears of every verified U. Replies
+come back in agent order.
 """
 
 from __future__ import annotations
@@ -83,6 +85,7 @@ class StepBarrier:
         self._collect: bytes | None = None  # step_tag(k) while step k is collected
         self._buf: list[tuple[int, bytes]] = []
         self._seen: set[int] = set()
+        self._saw: Callable[[int], None] | None = None
 
     def callback(self, slot: int) -> zenoh.handlers.Callback:
         """The subscriber callback of agent ``slot``'s u key (see the module docstring)."""
@@ -129,8 +132,13 @@ class StepBarrier:
         idle: Callable[[Event, int], None],
         poll: Callable[[int], None],
         on_timeout: Callable[[int, list[AgentReply | None]], None],
+        check: Callable[[int, list[AgentReply | None]], None] | None = None,
+        saw: Callable[[int], None] | None = None,
     ) -> list[AgentReply]:
         """Put r(k) and every MEAS(k), call ``meanwhile``, then collect every U(k)."""
+        if check is None:
+            check = _nothing
+        self._saw = saw
         self._take(k)
         replies: list[AgentReply | None] = [None] * len(self.configs)
         try:
@@ -147,6 +155,7 @@ class StepBarrier:
                 meanwhile()
             missing = len(replies)
             deadline = time.monotonic() + timeout
+            next_check = time.monotonic() + _POLL_PERIOD
             get = self.q.get
             while missing:
                 now = time.monotonic()
@@ -158,6 +167,7 @@ class StepBarrier:
                     if not missing:
                         break
                     poll(k)
+                    check(k, replies)
                     if time.monotonic() >= deadline:
                         on_timeout(k, replies)
                     continue
@@ -166,6 +176,9 @@ class StepBarrier:
                     missing -= self._on_step_u(val, data, k, replies, on_other)
                 elif tag != EV_UWAKE:
                     idle(ev, k)
+                if now >= next_check:  # beats keep the queue busy: check anyway
+                    next_check = now + _POLL_PERIOD
+                    check(k, replies)
                 for slot, data in self._take(k):
                     missing -= self._on_step_u(slot, data, k, replies, on_other)
         finally:
@@ -189,6 +202,8 @@ class StepBarrier:
         got = self.u_in[slot].verify(data, k, k)
         if got is None:
             return 0
+        if self._saw is not None:
+            self._saw(slot)
         vals = got[1]
         m, h, n = self.sizes[slot]
         replies[slot] = AgentReply(
@@ -222,3 +237,7 @@ class StepBarrier:
             step=k,
             link=keys.u(first.i),
         )
+
+
+def _nothing(k: int, replies: list[AgentReply | None]) -> None:
+    return None

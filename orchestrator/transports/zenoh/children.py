@@ -1,11 +1,12 @@
 """The processes of a run that the orchestrator starts or asks for.
 
 :class:`Launcher` spawns the local agent processes (``sys.executable -m
-bipform.agents.peer.main --run R --agent I,J --connect EP``, the secret in
-``BIPFORM_SECRET``, fault injection in ``BIPFORM_INJECT``), prints (or hands to
-``on_command``) the command of every process that runs on another host (external agents and
-plant hosts, grouped by host; the secret goes to a 0600 key file), watches the spawned
-children and ends them (grace, terminate, kill). It knows no Zenoh and no wire format.
+bipform.agents.peer.main --run R --agent I,J --connect EP --key-fd N``: the process's own
+key over a pipe, never the environment; fault injection in ``BIPFORM_INJECT``), prints (or
+hands to ``on_command``) the command of every process that runs on another host (external
+agents and plant hosts, grouped by host; each gets its own 0600 key file holding that
+process's key only, never the run's secret), watches the spawned children and ends them
+(grace, terminate, kill). It knows no Zenoh and no wire format.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from ....agents.peer.faults import INJECT_ENV, InjectSpec
+from ....agents.peer.keyring import ProcessKey, agents_label, plants_label
 from ....agents.peer.main import SECRET_ENV
 from ....agents.peer.session import ConfigFiles
 from ....errors import PeerError
@@ -103,7 +105,8 @@ class Launcher:
         self.children: list[Child] = []
         self.commands: list[str] = []
         self.host_commands: list[tuple[str | None, str]] = []
-        self.key_file: Path | None = None
+        self.key_file: Path | None = None  # the base name of the key files
+        self.key_files: dict[str, Path] = {}  # process label -> its key file
         self._tmp: Path | None = None
         self._finalizer: weakref.finalize | None = None
 
@@ -158,32 +161,46 @@ class Launcher:
         owner: object,
         run_id: str,
         groups: list[tuple[int, ...]],
-        secret: bytes,
+        key_of: Callable[[str], ProcessKey],
         join_timeout: float,
         inject_of: Callable[[tuple[int, ...]], str | None],
     ) -> None:
-        """Start one agent process per group; they are killed at interpreter exit if
-        ``owner`` is collected without :meth:`kill`."""
+        """Start one agent process per group, each handed its key (``key_of(label)``) over a
+        pipe; they are killed at interpreter exit if ``owner`` is collected without
+        :meth:`kill`."""
         env = dict(os.environ)
-        env[SECRET_ENV] = secret.hex()
+        env.pop(SECRET_ENV, None)  # keys go over a pipe, never the environment
         self._finalizer = weakref.finalize(owner, kill_children, self.children)
         for group in groups:
-            argv = [
-                self._python,
-                "-m",
-                "bipform.agents.peer.main",
-                *self._agent_args(run_id, group, join_timeout),
-            ]
-            # only what this transport was asked for: an inherited variable does not leak
-            env[INJECT_ENV] = inject_of(group) or "off"
-            proc = subprocess.Popen(
-                argv,
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                env=dict(env),
-                close_fds=True,
-            )
+            rfd, wfd = os.pipe()
+            try:
+                # the key (< 200 B) fits the pipe's buffer: written whole before the child runs
+                os.write(wfd, key_of(agents_label(group)).to_text().encode())
+                os.close(wfd)
+                wfd = -1
+                argv = [
+                    self._python,
+                    "-m",
+                    "bipform.agents.peer.main",
+                    *self._agent_args(run_id, group, join_timeout),
+                    "--key-fd",
+                    str(rfd),
+                ]
+                # only what this transport was asked for: an inherited variable does not leak
+                env[INJECT_ENV] = inject_of(group) or "off"
+                proc = subprocess.Popen(
+                    argv,
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.STDOUT,
+                    env=dict(env),
+                    close_fds=True,
+                    pass_fds=(rfd,),
+                )
+            finally:
+                os.close(rfd)
+                if wfd >= 0:
+                    os.close(wfd)
             self.children.append(Child(group, proc))
             self.commands.append(shlex.join(argv))
 
@@ -192,17 +209,25 @@ class Launcher:
         run_id: str,
         ids: Sequence[int],
         plants: Sequence[Any],
-        secret: bytes,
+        key_of: Callable[[str], ProcessKey],
         join_timeout: float,
         inject_of: Callable[[tuple[int, ...]], str | None],
     ) -> None:
-        """Write the key file; print the command of every process on another host
+        """Write one key file per process on another host (its own key ``key_of(label)``
+        only, never the run's secret); print the command of every such process
         (``plants``: the RemotePlants, each with ``name``, ``path``, ``host``, ``index``)."""
-        path = self._key_file or (self._tmpdir(run_id) / "run.key")
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(secret.hex() + "\n")
-        self.key_file = path
+        base = self._key_file or (self._tmpdir(run_id) / "run.key")
+        self.key_file = base
+
+        def write_key(label: str) -> Path:
+            tail = label.replace("/", "-")
+            path = base.with_name(f"{base.stem}.{tail}{base.suffix or '.key'}")
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w") as f:
+                f.write(key_of(label).to_text())
+            self.key_files[label] = path
+            return path
+
         printing = self._on_command is None
 
         def say(text: str) -> None:
@@ -220,6 +245,7 @@ class Launcher:
             text = inject_of(group)
             if text is not None and InjectSpec.parse(text) is not None:
                 argv += ["--inject", text]
+            path = write_key(agents_label(group))
             lines.append((host, shlex.join([*argv, "--key-file", str(path)])))
         by_host: dict[str, list[Any]] = {}
         for rp in sorted(plants, key=lambda r: r.index or 0):
@@ -233,11 +259,12 @@ class Launcher:
             label = None if host.startswith("\0") else host
             if label is not None:
                 argv += ["--host-name", label]
+            path = write_key(plants_label(rp.index or 0 for rp in rps))
             lines.append((label, shlex.join([*argv, "--key-file", str(path)])))
         if printing:
             say(
-                f"bipform: run {run_id}: start these on the other hosts (the run secret "
-                f"is in {path}: copy it there, mode 0600):"
+                f"bipform: run {run_id}: start these on the other hosts (each with its "
+                "own key file: copy it there, mode 0600; it holds that process's key only):"
             )
             loop = [ep for ep in self.connect if is_loopback(ep)]
             if loop and any(h is not None for h, _ in lines):

@@ -1,7 +1,11 @@
 """The orchestrator's side of the agents' join (specs/protocol.md section 4).
 
-:class:`JoinDesk` answers the configuration queries on ``config/agent/<i>`` (signed JOIN ->
-signed CONFIG; another protocol version is refused, naming both versions, and counted), keeps
+:class:`JoinDesk` answers the configuration queries on ``config/agent/<i>`` (JOIN signed with
+the join key of the process it claims -> CONFIG signed with that key, carrying the agent's
+link keys sealed for that process (:mod:`bipform.agents.peer.sealing`); a JOIN that does not
+verify gets a refusal signed with the claimed process's key, so only that process can take
+it as the orchestrator's, and counts as forged; another protocol version is refused, naming
+both versions, and counted), keeps
 who asked (``joined``: host, pid), who is READY and whose liveliness token is seen, and says
 in words where a missing agent got stuck. :meth:`JoinDesk.wait` is the join loop: until every
 agent is READY and alive (bounded by the join timeout), put a CONTROL probe every 50 ms and
@@ -18,8 +22,10 @@ from typing import Any
 import zenoh
 
 from ....agents.control.laws import AgentConfig
+from ....agents.peer.keyring import RunKeyRing, parse_process_label
 from ....agents.peer.keys import RunKeys
-from ....agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version
+from ....agents.peer.sealing import seal_keys
+from ....agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version, peek_json_field
 from ....errors import ProtocolError, TransportTimeout
 
 __all__ = ["JoinDesk"]
@@ -33,7 +39,9 @@ class JoinDesk:
 
     Parameters
     ----------
-    keys, signer, verifier : the run's keys and the orchestrator's signer and verifier.
+    keys : the run's key expressions.
+    ring : the run's key ring (process join keys and secrets, every agent's link keys).
+    verifier : the orchestrator's verifier (its counts take the join's too).
     configs : every agent's configuration (the CONFIG replies carry them).
     timeout : the step timeout (told to the agents).
     agent_hosts : ``{agent id: host}`` the agents were placed on (for the messages).
@@ -43,14 +51,14 @@ class JoinDesk:
         self,
         *,
         keys: RunKeys,
-        signer: Signer,
+        ring: RunKeyRing,
         verifier: Verifier,
         configs: Sequence[AgentConfig],
         timeout: float,
         agent_hosts: dict[int, str],
     ) -> None:
         self.keys = keys
-        self.signer = signer
+        self.ring = ring
         self.verifier = verifier
         self.configs = tuple(configs)
         self.slot = {c.i: n for n, c in enumerate(self.configs)}
@@ -60,6 +68,7 @@ class JoinDesk:
         self.ready: set[int] = set()
         self.joined: dict[int, dict[str, Any]] = {}
         self.refused: dict[int, str] = {}
+        self.forged_joins = 0  # JOINs that did not verify (or claimed a process without i)
 
     def answer(self, query: zenoh.Query) -> None:
         """One configuration query: reply CONFIG, or an error reply saying why not."""
@@ -83,14 +92,42 @@ class JoinDesk:
                 self.refused[i] = str(exc)
                 self.verifier.rejected["version"] = self.verifier.rejected.get("version", 0) + 1
                 return
-            self.verifier.forget(Kind.JOIN, i, i)  # a restarted agent may ask again
-            msg = self.verifier.verify(payload, kinds=Kind.JOIN, sender=i, subject=i)
-            if msg is None or msg.obj is None:
-                query.reply_err(f"join of agent {i} rejected ({self.verifier.last_reason})")
+            label = peek_json_field(payload, "process")
+            try:
+                role, ids = parse_process_label(label or "")
+            except ValueError:
+                role, ids = "", frozenset()
+            if label is None or role != "agents" or i not in ids:
+                self._count("bad_mac")
+                self.forged_joins += 1
+                query.reply_err(
+                    f"join of agent {i} rejected (no key of a process hosting agent {i}: "
+                    f"process {label!r})"
+                )
                 return
+            ring = self.ring.join_ring(label)
+            verifier = Verifier(ring, run_id, me=0, role="orchestrator")
+            msg = verifier.verify(payload, kinds=Kind.JOIN, sender=i, subject=i)
+            signer = Signer(ring, run_id)
+            if msg is None or msg.obj is None:
+                self._count(verifier.last_reason or "malformed")
+                self.forged_joins += 1
+                text = f"join of agent {i} rejected ({verifier.last_reason})"
+                # signed with the key of the process the JOIN claims: only that process
+                # can take the refusal as the orchestrator's
+                query.reply_err(signer.json(Kind.CONFIG, 0, i, 0, {"error": text}))
+                return
+            self.verifier.accepted += 1
             cfg = self.configs[self.slot[i]]
             self.joined[i] = msg.obj
-            reply = self.signer.json(
+            sealed = seal_keys(
+                self.ring.process_secret(label),
+                run_id,
+                i,
+                self.ring.agent_keys(i),
+                out={i: self.ring.out.get(i, ())},
+            )
+            reply = signer.json(
                 Kind.CONFIG,
                 0,
                 i,
@@ -100,11 +137,16 @@ class JoinDesk:
                     "run": run_id,
                     "protocol": VERSION,
                     "timeout": self.timeout,
+                    "keys": sealed,
                 },
             )
             query.reply(query.key_expr, reply)
         finally:
             query.drop()
+
+    def _count(self, reason: str) -> None:
+        """Count a JOIN dropped by a verifier other than :attr:`verifier` (under its reason)."""
+        self.verifier.rejected[reason] = self.verifier.rejected.get(reason, 0) + 1
 
     def host_of(self, i: int) -> str:
         """`` on host H (pid N)`` for a joined agent, else the host it was placed on."""

@@ -2,8 +2,11 @@
 
 :class:`PlantDesk` serves the :class:`~bipform.orchestrator.plants.host.RemotePlant` objects of
 one run (specs/protocol.md section 11). A RemotePlant's setup() waits (bounded by the join
-timeout) for a plant host to ask ``config/plants`` (signed PLANT_JOIN, answered with
-PLANT_CONFIG when its FMUs have the orchestrator's SHA-256) and for its liveliness token
+timeout) for a plant host to ask ``config/plants`` (PLANT_JOIN signed with the join key of
+the ``plants/<p>,...`` process it claims, answered with PLANT_CONFIG signed with that key and
+carrying the keys of its participants' ``fmu/<p>`` channels sealed for that process, when its
+FMUs have the orchestrator's SHA-256 and its key covers them; refusals are signed the same
+way, so an outsider cannot end a host's join) and for its liveliness token
 ``alive/fmu/<p>``, then sends PLANT_INIT; each call afterwards is one request on
 ``fmu/<p>/call`` and one reply on ``fmu/<p>/reply`` (bounded by the step timeout). A
 PLANT_ERROR reply raises ParticipantError with the FMU's own message, the host and the step;
@@ -23,9 +26,11 @@ from typing import Any, Protocol
 import numpy as np
 import zenoh
 
+from ....agents.peer.keyring import RunKeyRing, parse_process_label
 from ....agents.peer.keys import RunKeys
+from ....agents.peer.sealing import seal_keys
 from ....agents.peer.session import queue_callback, token_callback
-from ....agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version
+from ....agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version, peek_json_field
 from ....errors import BipformError, ParticipantError, ProtocolError
 from ...plants.host import RemotePlant
 
@@ -42,6 +47,7 @@ class _Core(Protocol):
     """What the desk needs of the transport."""
 
     keys: RunKeys
+    ring: RunKeyRing
     signer: Signer
     verifier: Verifier
     timeout: float
@@ -150,15 +156,29 @@ class PlantDesk:
             except ProtocolError as exc:
                 query.reply_err(str(exc))
                 return
-            verifier.forget(Kind.PLANT_JOIN, 0, 0)  # every host joins with k = 0
-            msg = verifier.verify(payload, kinds=Kind.PLANT_JOIN, sender=0, subject=0)
-            if msg is None or msg.obj is None:
-                query.reply_err(f"plant host join rejected ({verifier.last_reason})")
+            label = peek_json_field(payload, "process")
+            try:
+                role, covers = parse_process_label(label or "")
+            except ValueError:
+                role, covers = "", frozenset()
+            if label is None or role != "plants":
+                _count(verifier, "bad_mac")
+                query.reply_err(f"plant host join rejected (no plant host key: {label!r})")
                 return
+            ring = core.ring.join_ring(label)
+            signer = Signer(ring, run_id)
+            join_verifier = Verifier(ring, run_id, me=0, role="orchestrator")
+            msg = join_verifier.verify(payload, kinds=Kind.PLANT_JOIN, sender=0, subject=0)
+            if msg is None or msg.obj is None:
+                _count(verifier, join_verifier.last_reason or "malformed")
+                query.reply_err(f"plant host join rejected ({join_verifier.last_reason})")
+                return
+            verifier.accepted += 1
             asked = msg.obj.get("participants")
             host = str(msg.obj.get("host") or "?")
             if not isinstance(asked, dict) or not asked:
-                query.reply_err("plant host join: no participants")
+                refusal = {"error": "plant host join: no participants"}
+                query.reply_err(signer.json(Kind.PLANT_CONFIG, 0, 0, 0, refusal))
                 return
             problems = []
             plants = {}
@@ -183,16 +203,28 @@ class PlantDesk:
                 if rp.setup_done and not rp.ended:
                     problems.append(f"{name}: already served by {self.text(rp)}")
                     continue
+                if rp.index not in covers:
+                    problems.append(
+                        f"{name}: the key of plant host process {label!r} does not cover "
+                        f"participant {rp.index}"
+                    )
+                    continue
                 plants[name] = {"index": rp.index, **rp.settings}
             if problems:
-                query.reply_err("; ".join(problems))
+                # signed with the host's join key: the host can tell it from a forgery
+                refusal = {"error": "; ".join(problems)}
+                query.reply_err(signer.json(Kind.PLANT_CONFIG, 0, 0, 0, refusal))
                 return
             for name in plants:
                 rp = self.remote[name]
                 rp.host = host
                 rp.pid = msg.obj.get("pid")
                 rp.joined = True
-            reply = core.signer.json(
+            keys = {}
+            for name in plants:
+                pi = self.remote[name].index
+                keys[f"fmu/{pi}"] = core.ring.key(f"fmu/{pi}")
+            reply = signer.json(
                 Kind.PLANT_CONFIG,
                 0,
                 0,
@@ -202,6 +234,12 @@ class PlantDesk:
                     "run": run_id,
                     "protocol": VERSION,
                     "timeout": core.timeout,
+                    "keys": seal_keys(
+                        core.ring.process_secret(label),
+                        run_id,
+                        0,
+                        {c: k for c, k in keys.items() if k is not None},
+                    ),
                 },
             )
             query.reply(query.key_expr, reply)
@@ -376,3 +414,8 @@ class PlantDesk:
     def end_all(self) -> None:
         for rp in self.remote.values():
             self.end(rp)
+
+
+def _count(verifier: Verifier, reason: str) -> None:
+    """Count a PLANT_JOIN dropped by a verifier other than the orchestrator's."""
+    verifier.rejected[reason] = verifier.rejected.get(reason, 0) + 1

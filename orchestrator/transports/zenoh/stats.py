@@ -27,6 +27,7 @@ class StatsBook:
         self.links: dict[int, dict[int, Any]] = {}  # agent i -> in-link j -> its report
         self.inject: dict[str, Any] = {}  # process (first agent) -> counts
         self.direct_from: dict[str, int] = {}  # process (first agent) -> step
+        self.forged_replies: dict[str, int] = {}  # process (first agent) -> forged CONFIGs
         self.seen: set[int] = set()  # agents reported since the last round began
         self.round_k = -1  # the step of the last round
 
@@ -50,6 +51,8 @@ class StatsBook:
             self.inject[str(i)] = obj["inject"]
         if isinstance(obj.get("direct_from"), int):
             self.direct_from[str(i)] = obj["direct_from"]
+        if isinstance(obj.get("forged_replies"), int):
+            self.forged_replies[str(i)] = obj["forged_replies"]
 
     def totals(self, own: dict[str, Any]) -> tuple[int, int, dict[str, int]]:
         """accepted, repeats and rejected-by-reason over ``own`` and every report."""

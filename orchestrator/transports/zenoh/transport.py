@@ -14,6 +14,7 @@ owns the session, the event queue and the run's state, and hands each job to its
 :mod:`.barrier`        the step barrier: r(k), MEAS(k) out, every U(k) in
 :mod:`.remote_plants`  plants served by plant hosts (RemotePlant calls)
 :mod:`.faults`         link policies and fault injection as handed to the agents
+:mod:`.liveness`       signed liveness: the orchestrator's CONTROL beats, silent agents
 :mod:`.stats`          the counts of every receiver
 =====================  ==================================================================
 
@@ -24,21 +25,24 @@ prepare(setup)  (the master calls it before the plants' setup; start() calls it 
     tokens ``alive/agent/*`` (with history); declare the publishers of r (``agent/0/eta``),
     of ``plant/<i>/meas`` and of ``control`` (congestion control BLOCK); serve the queryable
     ``config/agent/*``; declare ``alive/orchestrator``; bind the remote plants to their
-    participant numbers and print (or hand to ``on_command``) the command of every process
-    that runs on another host.
+    participant numbers, start the signed CONTROL beats (agents count the orchestrator's
+    silence from their first JOIN on) and print (or hand to ``on_command``) the command of
+    every process that runs on another host, each with its own key file.
 start(setup)
     spawn the local agent processes; until every agent is READY and its liveliness token is
     seen (bounded by ``join_timeout``): probe, answer configuration queries, watch for dead
     children and ERROR messages. Then put CONTROL start.
 exchange(k, r, meas)
-    the step barrier; an agent process that exits or whose liveliness token goes raises
-    PeerError naming it and k; a missing reply raises TransportTimeout naming the agent, its
+    the step barrier; an agent process that exits, whose liveliness token goes, or that
+    sends no signed message (BEAT, READY, U) for ``alive_timeout`` raises PeerError naming
+    it and k; a missing reply raises TransportTimeout naming the agent, its
     key and k.
 stats()
     CONTROL stats, wait (bounded) for every process's STATS; see :mod:`.stats`.
 close()
     a last stats round, PLANT_END to the remote plants, CONTROL stop (abort after an error),
-    wait ``grace`` seconds for the children, then terminate, then kill; close the session.
+    wait ``grace`` seconds for the children, then terminate, then kill; stop the beats; close
+    the session.
     Idempotent; children are also killed at interpreter exit if close() was never called.
 """
 
@@ -48,6 +52,7 @@ import os
 import queue
 import secrets
 import sys
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -58,9 +63,10 @@ import zenoh
 
 from ....agents.control.laws import AgentConfig
 from ....agents.peer.faults import InjectedPublisher, Injector, InjectSpec
+from ....agents.peer.keyring import ProcessKey, RunKeyRing
 from ....agents.peer.keys import RunKeys
 from ....agents.peer.session import close_session, token_callback
-from ....agents.peer.wire import Kind, Signer, Verifier, peek_kind
+from ....agents.peer.wire import FMU_BASE, VERSION, Kind, Signer, Verifier, peek_kind
 from ....errors import BipformError, PeerError
 from ...plants.fmu import FmuPlant, Plant
 from ...plants.host import RemotePlant
@@ -69,6 +75,7 @@ from . import faults
 from .barrier import EV_U, StepBarrier
 from .children import Launcher
 from .join import JoinDesk
+from .liveness import Beats, Silence
 from .remote_plants import EV_PALIVE, EV_PLANT, EV_PQUERY, PlantDesk
 from .session import child_connect, open_orchestrator_session
 from .stats import StatsBook
@@ -109,8 +116,9 @@ class ZenohTransport:
     grace : seconds agents get to exit after the stop message before being terminated.
     on_command : receives each ``bipform agent ...`` command line for external agents
         (default: printed to stderr).
-    key_file : where the secret goes for external agents and plant hosts (default: a 0600
-        file in a temporary directory).
+    key_file : the base name of the key files of external agents and plant hosts, one per
+        process (``run.agents-1,2.key``, ``run.plants-0.key``; default: 0600 files in a
+        temporary directory); each holds that process's key only, never the run's secret.
     plant_command : the command printed for plant hosts (default ``bipform plant-host``).
     link_policy : ``{(j, i): (on_timeout, timeout s)}`` of agent links j -> i whose receiver
         waits at most that long for eta_j(k) (``spec.link_policy_of(scenario)``); every
@@ -125,6 +133,7 @@ class ZenohTransport:
     name = "zenoh"
     verifier: Verifier  # set by prepare()
     signer: Signer
+    ring: RunKeyRing
     keys: RunKeys
 
     def __init__(
@@ -208,6 +217,9 @@ class ZenohTransport:
         self._failed: str | None = None
         self._closed = False
         self._ctl_seq = 0
+        self._ctl_lock = threading.Lock()  # the beat thread puts CONTROL too: one sequence
+        self._beats = Beats(lambda: self._control("beat"))
+        self._silence = Silence(alive_timeout=2.0)
         self._pub_ctl: Any = None  # the CONTROL publisher (injected when asked)
         self._meas_sizes: list[int] = []
         self.timeout = 10.0
@@ -244,8 +256,32 @@ class ZenohTransport:
 
     @property
     def key_file(self) -> Path | None:
-        """Where the run secret was written for the other hosts (None: nothing announced)."""
+        """The base name of the key files written for the other hosts (None: nothing
+        announced); :attr:`key_files` has each process's file."""
         return self._launcher.key_file
+
+    @property
+    def key_files(self) -> dict[str, Path]:
+        """``{process label: key file}`` of every process announced for another host."""
+        return self._launcher.key_files
+
+    @property
+    def alive_timeout(self) -> float:
+        """Seconds without a signed message after which an agent counts as gone."""
+        return self._silence.alive_timeout
+
+    @alive_timeout.setter
+    def alive_timeout(self, seconds: float) -> None:
+        self._silence.alive_timeout = float(seconds)
+
+    @property
+    def forged_joins(self) -> int:
+        """JOINs the orchestrator could not verify."""
+        return self._desk.forged_joins if self._desk is not None else 0
+
+    def process_key(self, label: str) -> ProcessKey:
+        """The key of the process ``label`` (``"agents/1,2"``, ``"plants/0,6"``)."""
+        return ProcessKey(self.run_id, label, self.ring.process_secret(label))
 
     @property
     def _alive(self) -> set[int]:
@@ -321,8 +357,15 @@ class ZenohTransport:
             for c in self._configs
         ]
         self._secret = setup.secret or secrets.token_bytes(32)
-        self.signer = Signer(self._secret, setup.run_id)
-        self.verifier = Verifier(self._secret, setup.run_id, role="orchestrator")
+        out: dict[int, list[int]] = {}
+        for c in self._configs:
+            for j, _ in c.in_links:
+                out.setdefault(int(j), []).append(c.i)
+        self.ring = RunKeyRing(
+            self._secret, setup.run_id, out=out, control=[c.i for c in self._configs]
+        )
+        self.signer = Signer(self.ring, setup.run_id)
+        self.verifier = Verifier(self.ring, setup.run_id, me=0, role="orchestrator")
         h0 = int(self._configs[0].eta0.shape[0])
         self._barrier = StepBarrier(
             q=self._q,
@@ -345,7 +388,7 @@ class ZenohTransport:
         faults.check_link_timeouts(self._configs, self.timeout)
         self._desk = JoinDesk(
             keys=self.keys,
-            signer=self.signer,
+            ring=self.ring,
             verifier=self.verifier,
             configs=self._configs,
             timeout=self.timeout,
@@ -361,15 +404,19 @@ class ZenohTransport:
             if bad:
                 raise BipformError(f"agent_hosts: run {self.run_id} has no agent {bad[0]}")
             self._plants.bind(self, {"leader": 0, **{c.name: c.i for c in self._configs}})
+            self.ring.control = tuple(
+                sorted([c.i for c in self._configs] + [FMU_BASE + p for p in self._plants.by_index])
+            )
             self._open()
             self._declare()
+            self._beats.start()  # from the first JOIN on: agents count silence from there
             ids = [c.i for c in self._configs]
             if self._launcher.external_groups(ids) or self._plants.remote:
                 self._launcher.announce(
                     self.run_id,
                     ids,
                     list(self._plants.remote.values()),
-                    self._secret,
+                    self.process_key,
                     self.join_timeout,
                     self._inject_of,
                 )
@@ -389,7 +436,7 @@ class ZenohTransport:
             groups = self._launcher.spawn_groups([c.i for c in self._configs])
             if groups:
                 self._launcher.spawn(
-                    self, self.run_id, groups, self._secret, self.join_timeout, self._inject_of
+                    self, self.run_id, groups, self.process_key, self.join_timeout, self._inject_of
                 )
             self._desk.wait(
                 self._q,
@@ -400,6 +447,7 @@ class ZenohTransport:
             )
             self._control("start")
             self._started = True
+            self._silence.started([c.i for c in self._configs])
         except BaseException as exc:
             self._failed = self._failed or f"start failed: {exc}"
             raise
@@ -527,10 +575,16 @@ class ZenohTransport:
                     data, kinds=Kind.U, sender=i, subject=i, min_k=step, max_k=step, n_floats=n
                 )
             return
+        if kind == Kind.BEAT:
+            if v.verify(data, kinds=Kind.BEAT, sender=i, subject=i) is not None:
+                self._silence.saw(i)
+            return
         if kind == Kind.READY:
             msg = v.verify(data, kinds=Kind.READY, sender=i, subject=i)
-            if msg is not None and self._desk is not None:
-                self._desk.ready.add(i)
+            if msg is not None:
+                self._silence.saw(i)
+                if self._desk is not None:
+                    self._desk.ready.add(i)
             return
         if kind == Kind.STATS:
             msg = v.verify(data, kinds=Kind.STATS, sender=i, subject=i)
@@ -557,11 +611,11 @@ class ZenohTransport:
         self._launcher.check(where, lambda i: self._configs[self._slot[i]].name)
 
     def _control(self, cmd: str, **extra: Any) -> int:
-        self._ctl_seq += 1
-        self._pub_ctl.put(
-            self.signer.json(Kind.CONTROL, 0, 0, self._ctl_seq, {"cmd": cmd, **extra})
-        )
-        return self._ctl_seq
+        with self._ctl_lock:  # the beat thread puts CONTROL too: one sequence
+            self._ctl_seq += 1
+            seq = self._ctl_seq
+            self._pub_ctl.put(self.signer.json(Kind.CONTROL, 0, 0, seq, {"cmd": cmd, **extra}))
+        return seq
 
     # -- steps -------------------------------------------------------------------------------
     def fail(self, reason: str) -> None:
@@ -605,6 +659,8 @@ class ZenohTransport:
                 idle=self.handle_idle,
                 poll=self._check_children,
                 on_timeout=self._timeout_error,
+                check=self._check_silent,
+                saw=lambda slot: self._silence.saw(self._configs[slot].i),
             )
         except BaseException as exc:
             self._failed = self._failed or f"step {k}: {exc}"
@@ -621,6 +677,20 @@ class ZenohTransport:
             alive=self._alive,
             host_of=self._host_of,
             timeout=self.timeout,
+        )
+
+    def _check_silent(self, k: int, replies: list[AgentReply | None]) -> None:
+        """Fail step k when an agent whose U(k) is missing fell silent (:class:`Silence`)."""
+        self._silence.check(
+            self.keys,
+            self._configs,
+            k,
+            replies,
+            timeout=self.timeout,
+            alive=self._alive,
+            host_of=self._host_of,
+            note=self._launcher.note,
+            drain=self._drain_errors,
         )
 
     # -- stats / close -----------------------------------------------------------------------
@@ -663,6 +733,7 @@ class ZenohTransport:
         accepted, repeats, rejected = book.totals(own)
         out = {
             "transport": self.name,
+            "protocol": VERSION,
             "run_id": self.run_id or None,
             "steps": self._k,
             "accepted": accepted,
@@ -698,11 +769,16 @@ class ZenohTransport:
         if inject:
             out["inject"] = inject
         out["direct_from"] = dict(book.direct_from)
+        if self.forged_joins:
+            out["forged_joins"] = self.forged_joins
+        if book.forged_replies:
+            out["forged_replies"] = dict(book.forged_replies)
         return out
 
     def close(self) -> None:
         if self._closed:
             return
+        self._beats.stop()
         try:
             if self._session is not None:
                 if self._started and self._failed is None and self._stats.round_k != self._k:
