@@ -806,3 +806,58 @@ def test_default_listen_follows_connect():
     conf = make_zenoh_config(connect=["tcp/127.0.0.1:7447"], listen=["tcp/127.0.0.1:0"])
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("mode")) == "peer"
+
+
+# -- direct mode under flooding: a stall would show as a timeout ---------------------------------
+@pytest.mark.slow
+def test_two_packed_processes_of_48_agents_flooding_each_other_do_not_stall():
+    """Direct mode (agents/peer/runtime.py) runs the control law and BLOCK puts inside Zenoh's
+    receive callback under the process lock. Two processes of 48 agents each, densely
+    linked across them (every ETA of one process is wanted by the other), put and receive
+    at once: if a blocking put in one callback could wait on the other process's callback
+    (itself blocked in a put), the step would never complete and the 60 s step timeout
+    would fire. The run completes, in direct mode from the first steps in both processes,
+    bit-identical to the in-process reference."""
+    from bipform.agents.control.generate import generate_scenario
+
+    scenario = generate_scenario(96, seed=11, extra_links=4)
+    dsg = design(scenario)
+    steps = 40
+    ref = reference(scenario, dsg, steps)
+    tr = ZenohTransport(agents="spawn", agents_per_process=48, timeout=60, join_timeout=240)
+    try:
+        tr.start(RunSetup("flood96", agent_configs(scenario, dsg), timeout=60))
+        assert len(tr.processes) == 2
+        got = closed_loop(scenario, dsg, tr, steps)
+        stats = tr.stats()
+    finally:
+        tr.close()
+    assert_identical(ref, got)
+    assert stats["rejected"] == {}
+    # both processes ran the step path in the callbacks (direct mode) almost from the start
+    assert len(stats["direct_from"]) == 2 and max(stats["direct_from"].values()) <= 2, stats[
+        "direct_from"
+    ]
+    cross = sum(
+        1 for ln in scenario.links if ln.src >= 1 and (ln.src - 1) // 48 != (ln.dst - 1) // 48
+    )
+    assert cross >= 48  # the two processes really flood each other
+
+
+@pytest.mark.zenoh
+def test_worker_step_path_is_the_same_run():
+    """``agent_step_path="worker"`` (bipform agent --step-path worker) keeps every message on
+    the worker thread: the same bytes, no direct mode."""
+    scenario, dsg = load("paper_example.toml")
+    ref = reference(scenario, dsg, 30)
+    tr = ZenohTransport(agents="spawn", agents_per_process=3, agent_step_path="worker")
+    try:
+        tr.start(RunSetup("worker-path", agent_configs(scenario, dsg), timeout=10))
+        got = closed_loop(scenario, dsg, tr, 30)
+        stats = tr.stats()
+    finally:
+        tr.close()
+    assert_identical(ref, got)
+    assert stats["direct_from"] == {}
+    with pytest.raises(ValueError, match="agent_step_path"):
+        ZenohTransport(agent_step_path="callback")

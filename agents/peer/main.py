@@ -37,6 +37,8 @@ from .wire import secret_from_hex
 __all__ = ["agent_main", "build_parser", "parse_agent_ids", "load_secret", "SECRET_ENV"]
 
 SECRET_ENV = "BIPFORM_SECRET"
+#: ``--step-path`` when not given (ZenohTransport sets it for the agents it spawns)
+STEP_PATH_ENV = "BIPFORM_STEP_PATH"
 
 
 def parse_agent_ids(text: str) -> list[int]:
@@ -105,6 +107,13 @@ def build_parser(prog: str = "bipform agent") -> argparse.ArgumentParser:
         "[,reorder=P][,duplicate=P][,seed=S][,stop=K[,resume=MS]] or off "
         f"(default: ${INJECT_ENV}, else off)",
     )
+    p.add_argument(
+        "--step-path",
+        choices=("direct", "worker"),
+        default=None,
+        help="where MEAS / ETA are handled once the run started: in the Zenoh callback "
+        f"(direct, the default) or on the worker thread (default: ${STEP_PATH_ENV}, else direct)",
+    )
     p.add_argument("--quiet", "-q", action="store_true", help="no progress lines")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
@@ -154,6 +163,9 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
         inject_text = args.inject if args.inject is not None else os.environ.get(INJECT_ENV)
         source = "--inject" if args.inject is not None else INJECT_ENV
         inject = _parse_inject(inject_text, source)
+        step_path = args.step_path or os.environ.get(STEP_PATH_ENV) or "direct"
+        if step_path not in ("direct", "worker"):
+            raise ValueError(f"{STEP_PATH_ENV}: expected direct or worker, got {step_path!r}")
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -176,6 +188,7 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
             log=log,
             host_name=args.host_name,
             inject=inject,
+            step_path=step_path,
         )
     except BipformError as exc:
         print(f"error: {exc}", file=sys.stderr)

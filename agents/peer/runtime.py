@@ -7,8 +7,10 @@ thread (the thread calling :meth:`PeerProcess.run`). Until the run starts, Zenoh
 only push ``(tag, slot, bytes)`` onto a queue and every computation and every put happens
 in the worker. Once it has started (and unless fault injection or a link timeout needs the
 worker's timers), MEAS and ETA messages are handled in the Zenoh callback that delivers them
-("direct" mode: no thread hand-off on the step path, the measured cost of a lock-step round
-on a 2-core host); the worker then only handles CONTROL, liveliness, signals and failures.
+("direct" mode: no thread hand-off on the step path; ``step_path="worker"`` /
+``bipform agent --step-path worker`` turns it off; the decision, its risk, its stress test
+and the figures measured are in README "Direct mode"); the worker then only handles
+CONTROL, liveliness, signals and failures.
 One lock serialises both, so the state machine below sees one message at a time, in the
 order each link delivered them.
 
@@ -72,7 +74,10 @@ from .keys import RunKeys
 from .session import close_session
 from .wire import FLAG_REPEAT, VERSION, Kind, Signer, Verifier, check_version
 
-__all__ = ["EXIT_ERROR", "EXIT_OK", "PeerProcess"]
+__all__ = ["EXIT_ERROR", "EXIT_OK", "STEP_PATHS", "PeerProcess"]
+
+#: where MEAS / ETA are handled once the run has started (module docstring, "Direct mode")
+STEP_PATHS = ("direct", "worker")
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -102,6 +107,9 @@ class PeerProcess:
         default ``socket.gethostname()``.
     inject : fault injection on this process's outgoing messages (:class:`InjectSpec`, or
         its text form); None (default): off, and nothing of it is on the message path.
+    step_path : ``"direct"`` (default: MEAS / ETA handled in the Zenoh callback once the run
+        has started) or ``"worker"`` (every message through the queue and the worker
+        thread); see "Direct mode" in the module docstring.
     """
 
     def __init__(
@@ -116,8 +124,14 @@ class PeerProcess:
         log: Callable[[str], None] | None = None,
         host_name: str | None = None,
         inject: InjectSpec | str | None = None,
+        step_path: str = "direct",
     ) -> None:
         self.keys = RunKeys(run_id)
+        if step_path not in STEP_PATHS:
+            raise ValueError(
+                f"step_path: expected one of {', '.join(STEP_PATHS)}, got {step_path!r}"
+            )
+        self.step_path = step_path
         if isinstance(inject, str):
             inject = InjectSpec.parse(inject)
         self.inject = inject
@@ -346,6 +360,7 @@ class PeerProcess:
     def _may_go_direct(self) -> bool:
         return (
             self._started
+            and self.step_path == "direct"
             and not self._direct
             and self._injector is None
             and self._stop_at is None

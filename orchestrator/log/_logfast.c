@@ -105,6 +105,10 @@ static PyObject *fill(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
     if (PyObject_GetBuffer(args[1], &slots, PyBUF_SIMPLE) < 0) goto done;
     if (PyObject_GetBuffer(args[2], &sizes, PyBUF_SIMPLE) < 0) goto done;
     if (PyObject_GetBuffer(args[3], &head, PyBUF_SIMPLE) < 0) goto done;
+    if (slots.len % 4 != 0 || sizes.len % 4 != 0) {
+        PyErr_SetString(PyExc_ValueError, "slots and sizes must be int32 buffers");
+        goto done;
+    }
     Py_ssize_t n_slots = slots.len / 4, n_vec = sizes.len / 4;
     if (PyTuple_GET_SIZE(pieces) != n_slots + 1) {
         PyErr_SetString(PyExc_ValueError, "pieces must be one more than slots");
@@ -118,7 +122,15 @@ static PyObject *fill(PyObject *mod, PyObject *const *args, Py_ssize_t nargs)
     /* the values: every vector's, then extra */
     const int32_t *size_of = (const int32_t *)sizes.buf;
     Py_ssize_t n_extra = PySequence_Fast_GET_SIZE(extra_seq), total = n_extra;
-    for (Py_ssize_t j = 0; j < n_vec; j++) total += size_of[j];
+    for (Py_ssize_t j = 0; j < n_vec; j++) {
+        /* the values buffer is sized from these: a negative size would shrink it below what
+           the vectors copied into it hold */
+        if (size_of[j] < 0) {
+            PyErr_SetString(PyExc_ValueError, "a vector size is negative");
+            goto done;
+        }
+        total += size_of[j];
+    }
     values = PyMem_Malloc((size_t)(total ? total : 1) * sizeof(double));
     if (values == NULL) {
         PyErr_NoMemory();

@@ -169,7 +169,23 @@ class FmuPlant:
         self._vr_u = vrs(inputs, "input")
         self._vr_y = vrs(outputs, "output")
         self._vr_x = vrs(states, "state")
-        nu, ny, nx = sizes if sizes is not None else (len(inputs), len(outputs), len(states))
+        nu, ny, nx = (len(inputs), len(outputs), len(states)) if sizes is None else sizes
+        if sizes is not None:
+            # the native batch stepper trusts these counts: each must be what the variables hold
+            for what, got, names in (
+                ("inputs", nu, inputs),
+                ("outputs", ny, outputs),
+                ("states", nx, states),
+            ):
+                arrays = any(getattr(by_name[nm], "dimensions", None) for nm in names)
+                ok = isinstance(got, int) and (got >= len(names) if arrays else got == len(names))
+                if not ok:
+                    want = f">= {len(names)} (arrays)" if arrays else str(len(names))
+                    raise ParticipantError(
+                        f"{name}: sizes: {got!r} values for {len(names)} {what} of "
+                        f"{self.path.name}, expected {want}",
+                        participant=name,
+                    )
         self.nu, self.ny, self.nx = nu, ny, nx
         self._tmp = ""
         self._slave = None
@@ -558,6 +574,9 @@ class PlantBatch:
             e.u = self._u.ctypes.data + u * self._u.itemsize
             e.o = self._o.ctypes.data + o * self._o.itemsize
         self._batched = batched
+        # the FMU instances the entries' handles belong to: a plant terminated (handles freed)
+        # or set up again since is refused before the C stepper could call a freed handle
+        self._slaves = [p._slave for p in batched]
         self._lib: Any = lib
         self._failure = _BatchFailure()
         self._args = (ctypes.addressof(self._entries), ctypes.addressof(self._failure))
@@ -616,6 +635,15 @@ class PlantBatch:
     def _native(self, phase: Any, run: _Run, *step: int) -> None:
         """One phase of the batched stepper on ``run``: the first failing FMU raises its error."""
         entries, failure = self._args
+        slaves = self._slaves
+        for n in range(run.lo, run.hi):
+            p = self._batched[n]
+            if p._slave is None or p._slave is not slaves[n]:
+                raise ParticipantError(
+                    f"{p.name}: the batch stepper holds FMU handles that were freed "
+                    "(the plant was terminated or set up again after the PlantBatch was made)",
+                    participant=p.name,
+                )
         if phase(entries, run.lo, run.hi, *step, failure):
             f = self._failure
             plant = self._batched[int(f.index)]

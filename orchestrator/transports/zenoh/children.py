@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from ....agents.peer.faults import INJECT_ENV, InjectSpec
-from ....agents.peer.main import SECRET_ENV
+from ....agents.peer.main import SECRET_ENV, STEP_PATH_ENV
 from ....agents.peer.session import ConfigFiles
 from ....errors import PeerError
 from .session import config_args, is_loopback
@@ -88,6 +88,7 @@ class Launcher:
         agents_per_process: int,
         external: bool,
         agent_hosts: dict[int, str],
+        step_path: str | None = None,
     ) -> None:
         self._python = python
         self._agent_command = list(agent_command)
@@ -98,6 +99,7 @@ class Launcher:
         self.agents_per_process = agents_per_process
         self.external = external
         self.agent_hosts = agent_hosts
+        self.step_path = step_path  # None: the agents' default (direct)
         self.agent_mode: str | None = None
         self.connect: list[str] = []  # what the children are told to connect to
         self.children: list[Child] = []
@@ -166,6 +168,9 @@ class Launcher:
         ``owner`` is collected without :meth:`kill`."""
         env = dict(os.environ)
         env[SECRET_ENV] = secret.hex()
+        env.pop(STEP_PATH_ENV, None)  # only what this transport was asked for
+        if self.step_path is not None:
+            env[STEP_PATH_ENV] = self.step_path
         self._finalizer = weakref.finalize(owner, kill_children, self.children)
         for group in groups:
             argv = [
@@ -217,6 +222,8 @@ class Launcher:
             ]
             if host is not None:
                 argv += ["--host-name", host]
+            if self.step_path is not None:
+                argv += ["--step-path", self.step_path]
             text = inject_of(group)
             if text is not None and InjectSpec.parse(text) is not None:
                 argv += ["--inject", text]

@@ -120,6 +120,9 @@ class ZenohTransport:
     agent_inject : injection text for the agent processes (spawned: ``$BIPFORM_INJECT``;
         external: ``--inject`` in the printed commands), or ``{agent id: text}`` for the
         processes hosting those agents (key 0: every agent not named); default off.
+    agent_step_path : ``"direct"`` or ``"worker"``: where the agents handle MEAS / ETA once
+        the run started (``bipform agent --step-path``; see "Direct mode" in
+        :mod:`bipform.agents.peer.runtime`); None: their default, direct.
     """
 
     name = "zenoh"
@@ -153,7 +156,10 @@ class ZenohTransport:
         link_policy: Mapping[tuple[int, int], tuple[str, float]] | None = None,
         inject: InjectSpec | str | None = None,
         agent_inject: str | Mapping[int, str] | None = None,
+        agent_step_path: str | None = None,
     ) -> None:
+        if agent_step_path not in (None, "direct", "worker"):
+            raise ValueError(f"agent_step_path: expected direct or worker, got {agent_step_path!r}")
         if agents not in ("spawn", "external"):
             raise ValueError(f"agents: expected 'spawn' or 'external', got {agents!r}")
         if int(agents_per_process) < 1:
@@ -190,6 +196,7 @@ class ZenohTransport:
             agents_per_process=self.agents_per_process,
             external=agents == "external",
             agent_hosts=self._agent_hosts,
+            step_path=agent_step_path,
         )
         self._injector: Injector | None = None
         self._stats = StatsBook()
