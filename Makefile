@@ -8,7 +8,7 @@ PIP    := $(PY) -m pip -q --disable-pip-version-check
 BIP    := $(VENV)/bin/bipform
 PYTEST_ARGS ?=
 
-.PHONY: demo test lint mypy mypy-tree bench clean venv
+.PHONY: demo test lint mypy mypy-tree asan bench clean venv
 
 $(VENV)/.stamp-base: pyproject.toml setup.py agents/peer/_wirefast.c orchestrator/log/_logfast.c
 	$(PYTHON) -m venv $(VENV)
@@ -45,6 +45,20 @@ lint: $(VENV)/.stamp-test
 	$(VENV)/bin/ruff check bipform agents orchestrator fmus tests
 	$(VENV)/bin/ruff format --check bipform agents orchestrator fmus tests
 	$(MAKE) --no-print-directory mypy
+
+# the C extensions (agents/peer/_wirefast.c, orchestrator/log/_logfast.c) built with ASan and
+# UBSan, then their differential tests (native vs Python, random inputs) and the input checks
+# of the native parts run against them; the normal builds are put back afterwards
+ASAN_CFLAGS := -fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer -g
+ASAN_TESTS ?= tests/test_native.py tests/test_wire.py tests/test_mcaplog.py
+
+asan: $(VENV)/.stamp-test
+	CFLAGS="$(ASAN_CFLAGS)" LDFLAGS="-fsanitize=address,undefined" $(PY) setup.py -q build_ext --inplace --force
+	status=0; \
+	LD_PRELOAD="$$(gcc -print-file-name=libasan.so) $$(gcc -print-file-name=libubsan.so)" \
+	ASAN_OPTIONS=detect_leaks=0:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
+	$(PY) -m pytest -q -p no:cacheprovider $(ASAN_TESTS) $(PYTEST_ARGS) || status=$$?; \
+	$(PY) setup.py -q build_ext --inplace --force >/dev/null; exit $$status
 
 bench: $(VENV)/.stamp-test
 	$(PY) bench/run.py
