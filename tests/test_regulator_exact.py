@@ -180,7 +180,7 @@ def test_a_real_cosimulated_run_has_the_same_floor_and_agrees_with_the_reference
 ):
     """FMU plants through fmpy, six Zenoh controller peers, 1,000 steps of law (50)."""
     from bipform.orchestrator.master import run
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
 
     obs = _Errors()
     res = run(
