@@ -73,16 +73,15 @@ class PlantDesk:
         self._bound = False
 
     # -- before the run ----------------------------------------------------------------------
-    def make(
-        self, link: Any, path: str | os.PathLike[str], name: str, **settings: Any
-    ) -> RemotePlant:
-        """A RemotePlant of participant ``name`` whose calls go through ``link``."""
+    def make(self, path: str | os.PathLike[str], name: str, **settings: Any) -> RemotePlant:
+        """A RemotePlant of participant ``name``; its calls come here (the desk is its
+        :class:`~bipform.orchestrator.plants.host.PlantLink`)."""
         if self._bound:
             raise BipformError(f"{name}: remote plants must be made before the run starts")
         if name in self.remote:
             raise BipformError(f"{name}: a remote plant of that name exists already")
         self.hosts.setdefault(name, None)
-        rp = RemotePlant(link, path, name, host=self.hosts[name], **settings)
+        rp = RemotePlant(self, path, name, host=self.hosts[name], **settings)
         self.remote[name] = rp
         return rp
 
@@ -240,7 +239,7 @@ class PlantDesk:
         return ParticipantError(text, participant=rp.name, step=k)
 
     # -- the RemotePlant's calls -------------------------------------------------------------
-    def setup(self, rp: RemotePlant) -> None:
+    def plant_setup(self, rp: RemotePlant) -> None:
         """RemotePlant.setup(): wait for its host, then instantiate and initialise the FMU."""
         core = self.core
         if core is None or not core.is_open:
@@ -268,13 +267,13 @@ class PlantDesk:
             except queue.Empty:
                 continue
             core.handle_idle(ev, None)
-        info = self.call(rp, Kind.PLANT_INIT, 0, None, what="instantiate")
+        info = self.plant_call(rp, Kind.PLANT_INIT, 0, None, what="instantiate")
         assert isinstance(info, dict)
         rp.setup_done = True
         if info.get("sha256") not in (None, rp.sha256):
             raise self._failed(rp, f"{self.text(rp)}: instantiated an FMU with another SHA-256", 0)
 
-    def call(
+    def plant_call(
         self,
         rp: RemotePlant,
         kind: Kind,
@@ -356,7 +355,7 @@ class PlantDesk:
             assert msg.values is not None
             return msg.values.copy()
 
-    def end(self, rp: RemotePlant) -> None:
+    def plant_end(self, rp: RemotePlant) -> None:
         """Terminate rp's FMU on its host (bounded wait; errors are not raised)."""
         if rp.ended:
             return
@@ -365,7 +364,7 @@ class PlantDesk:
         if not rp.setup_done or rp.failed or core is None or not core.is_open:
             return
         try:
-            rp.end_info = self.call(  # type: ignore[assignment]
+            rp.end_info = self.plant_call(  # type: ignore[assignment]
                 rp, Kind.PLANT_END, rp.step, None, what="terminate", timeout=min(core.timeout, 5.0)
             )
         except BipformError:
@@ -375,4 +374,4 @@ class PlantDesk:
 
     def end_all(self) -> None:
         for rp in self.remote.values():
-            self.end(rp)
+            self.plant_end(rp)

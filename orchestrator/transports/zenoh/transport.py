@@ -276,30 +276,7 @@ class ZenohTransport:
         served by a plant host; settings as for :class:`FmuPlant`."""
         if self._prepared:
             raise BipformError(f"{name}: remote plants must be made before the run starts")
-        return self._plants.make(self, path, name, **settings)
-
-    def plant_setup(self, rp: RemotePlant) -> None:
-        """RemotePlant.setup() (:meth:`PlantDesk.setup`)."""
-        if not self._prepared:
-            raise BipformError(f"{rp.name}: remote plant set up before the transport is prepared")
-        self._plants.setup(rp)
-
-    def plant_call(
-        self,
-        rp: RemotePlant,
-        kind: Kind,
-        step: int,
-        u: np.ndarray | None,
-        *,
-        what: str,
-        timeout: float | None = None,
-    ) -> np.ndarray | dict[str, Any]:
-        """One call on rp's FMU (:meth:`PlantDesk.call`)."""
-        return self._plants.call(rp, kind, step, u, what=what, timeout=timeout)
-
-    def plant_end(self, rp: RemotePlant) -> None:
-        """Terminate rp's FMU on its host (:meth:`PlantDesk.end`)."""
-        self._plants.end(rp)
+        return self._plants.make(path, name, **settings)
 
     # -- start -------------------------------------------------------------------------------
     def prepare(self, setup: RunSetup) -> None:
