@@ -128,6 +128,9 @@ class ZenohTransport:
     agent_inject : injection text for the agent processes (spawned: ``$BIPFORM_INJECT``;
         external: ``--inject`` in the printed commands), or ``{agent id: text}`` for the
         processes hosting those agents (key 0: every agent not named); default off.
+    agent_step_path : ``"direct"`` or ``"worker"``: where the agents handle MEAS / ETA once
+        the run started (``bipform agent --step-path``; see "Direct mode" in
+        :mod:`bipform.agents.peer.runtime`); None: their default, direct.
     """
 
     name = "zenoh"
@@ -162,7 +165,10 @@ class ZenohTransport:
         link_policy: Mapping[tuple[int, int], tuple[str, float]] | None = None,
         inject: InjectSpec | str | None = None,
         agent_inject: str | Mapping[int, str] | None = None,
+        agent_step_path: str | None = None,
     ) -> None:
+        if agent_step_path not in (None, "direct", "worker"):
+            raise ValueError(f"agent_step_path: expected direct or worker, got {agent_step_path!r}")
         if agents not in ("spawn", "external"):
             raise ValueError(f"agents: expected 'spawn' or 'external', got {agents!r}")
         if int(agents_per_process) < 1:
@@ -199,6 +205,7 @@ class ZenohTransport:
             agents_per_process=self.agents_per_process,
             external=agents == "external",
             agent_hosts=self._agent_hosts,
+            step_path=agent_step_path,
         )
         self._injector: Injector | None = None
         self._stats = StatsBook()
@@ -305,30 +312,7 @@ class ZenohTransport:
         served by a plant host; settings as for :class:`FmuPlant`."""
         if self._prepared:
             raise BipformError(f"{name}: remote plants must be made before the run starts")
-        return self._plants.make(self, path, name, **settings)
-
-    def plant_setup(self, rp: RemotePlant) -> None:
-        """RemotePlant.setup() (:meth:`PlantDesk.setup`)."""
-        if not self._prepared:
-            raise BipformError(f"{rp.name}: remote plant set up before the transport is prepared")
-        self._plants.setup(rp)
-
-    def plant_call(
-        self,
-        rp: RemotePlant,
-        kind: Kind,
-        step: int,
-        u: np.ndarray | None,
-        *,
-        what: str,
-        timeout: float | None = None,
-    ) -> np.ndarray | dict[str, Any]:
-        """One call on rp's FMU (:meth:`PlantDesk.call`)."""
-        return self._plants.call(rp, kind, step, u, what=what, timeout=timeout)
-
-    def plant_end(self, rp: RemotePlant) -> None:
-        """Terminate rp's FMU on its host (:meth:`PlantDesk.end`)."""
-        self._plants.end(rp)
+        return self._plants.make(path, name, **settings)
 
     # -- start -------------------------------------------------------------------------------
     def prepare(self, setup: RunSetup) -> None:
