@@ -28,10 +28,22 @@ from ....agents.peer.sealing import seal_keys
 from ....agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version, peek_json_field
 from ....errors import ProtocolError, TransportTimeout
 
-__all__ = ["JoinDesk"]
+__all__ = ["JoinDesk", "claimed_process"]
 
 _PROBE_PERIOD = 0.05
 _POLL_PERIOD = 0.25
+
+
+def claimed_process(payload: bytes) -> tuple[str | None, str, frozenset[int]]:
+    """``(label, role, ids)`` of the process a JOIN / PLANT_JOIN claims (``"process"``, read
+    before it is verified: it says which process's join key verifies it); ``role`` is ``""``
+    and ``ids`` empty when the label is missing or not a process label."""
+    label = peek_json_field(payload, "process")
+    try:
+        role, ids = parse_process_label(label or "")
+    except ValueError:
+        return label, "", frozenset()
+    return label, role, ids
 
 
 class JoinDesk:
@@ -92,11 +104,7 @@ class JoinDesk:
                 self.refused[i] = str(exc)
                 self.verifier.rejected["version"] = self.verifier.rejected.get("version", 0) + 1
                 return
-            label = peek_json_field(payload, "process")
-            try:
-                role, ids = parse_process_label(label or "")
-            except ValueError:
-                role, ids = "", frozenset()
+            label, role, ids = claimed_process(payload)
             if label is None or role != "agents" or i not in ids:
                 self._count("bad_mac")
                 self.forged_joins += 1

@@ -26,13 +26,14 @@ from typing import Any, Protocol
 import numpy as np
 import zenoh
 
-from ....agents.peer.keyring import RunKeyRing, parse_process_label
+from ....agents.peer.keyring import RunKeyRing
 from ....agents.peer.keys import RunKeys
 from ....agents.peer.sealing import seal_keys
 from ....agents.peer.session import queue_callback, token_callback
-from ....agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version, peek_json_field
+from ....agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version
 from ....errors import BipformError, ParticipantError, ProtocolError
 from ...plants.host import RemotePlant
+from .join import claimed_process
 
 __all__ = ["EV_PALIVE", "EV_PLANT", "EV_PQUERY", "PlantDesk"]
 
@@ -155,11 +156,7 @@ class PlantDesk:
             except ProtocolError as exc:
                 query.reply_err(str(exc))
                 return
-            label = peek_json_field(payload, "process")
-            try:
-                role, covers = parse_process_label(label or "")
-            except ValueError:
-                role, covers = "", frozenset()
+            label, role, covers = claimed_process(payload)
             if label is None or role != "plants":
                 _count(verifier, "bad_mac")
                 query.reply_err(f"plant host join rejected (no plant host key: {label!r})")
