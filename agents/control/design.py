@@ -18,6 +18,7 @@ The certificate lists every spectral radius with pass/fail; the Kronecker observ
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from fractions import Fraction
 from typing import Any
 
 import numpy as np
@@ -34,6 +35,8 @@ __all__ = [
     "Design",
     "design",
     "solve_regulator",
+    "RegulatorSolution",
+    "EXACT_LIMIT",
     "lqr_gain",
     "place_gain",
     "filter_gain",
@@ -82,6 +85,8 @@ class AgentGains:
     d: float
     g: float
     regulator_residual: float
+    regulator_path: str = ""
+    regulator_equations_residual: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -142,6 +147,8 @@ class Design:
                     "d": a.d,
                     "g": a.g,
                     "regulator_residual": a.regulator_residual,
+                    "regulator_path": a.regulator_path,
+                    "regulator_equations_residual": a.regulator_equations_residual,
                 }
                 for a in self.agents
             ],
@@ -212,30 +219,277 @@ def exosystem(leader: Leader) -> tuple[np.ndarray, np.ndarray]:
     return S_v, C_v
 
 
-def solve_regulator(
-    A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, S_v: np.ndarray, C_v: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Solve the output-regulation equations (15) for (X, U).
+EXACT_LIMIT = 64
+"""Decoupled blocks of the regulator equations up to this many unknowns are solved in exact
+integer arithmetic (larger blocks: LU with iterative refinement on exact residuals)."""
+REFINE_STEPS = 4
 
-    ``X S_v = A X + B U`` and ``0 = C X + D U - C_v``, vectorised column-major:
-    ``(S_v^T (x) I - I (x) A) vec X - (I (x) B) vec U = 0``. Returns (X, U, residual); for
-    m > p the minimum-norm solution is returned.
+_Rows = list[dict[int, int]]
+
+
+@dataclass(frozen=True)
+class RegulatorSolution:
+    """Solution (X, U) of the regulator equations (15) and how it was obtained.
+
+    Attributes
+    ----------
+    X, U : (n, q) and (m, q) float arrays, q = h + p; correctly rounded on path ``"exact"``.
+    residual : max-abs residual of (15) at the returned (rounded) X, U, evaluated exactly.
+    path : ``"exact"`` (every decoupled block solved in exact arithmetic, rounded once),
+        ``"refined"`` (a block above :data:`EXACT_LIMIT` unknowns: LU plus iterative
+        refinement on exact residuals, rounded once) or ``"lstsq"`` (non-square or singular
+        system: minimum-norm least squares).
+    blocks : number of decoupled blocks the Kronecker system splits into (the connected
+        components of its sparsity pattern).
+    exact : the unrounded solution ``[vec X; vec U]`` as fractions (None on path ``"lstsq"``).
+    """
+
+    X: np.ndarray
+    U: np.ndarray
+    residual: float
+    path: str
+    blocks: int
+    exact: tuple[Fraction, ...] | None = field(default=None, repr=False, compare=False)
+
+    def feedforward(self, K1: np.ndarray) -> np.ndarray:
+        """``[K2, K3] = U - K1 X`` (m, q), from the unrounded (X, U) and rounded once.
+
+        Exact for the float ``K1`` given, so on path ``"exact"`` this is the correctly rounded
+        value of ``U - K1 X`` (entries that are exactly zero are exact zeros). On path
+        ``"lstsq"`` it is the float product.
+        """
+        K1 = np.asarray(K1, dtype=float)
+        if self.exact is None:
+            return self.U - K1 @ self.X
+        n, q = self.X.shape
+        m = self.U.shape[0]
+        x = self.exact
+        K1e = [[Fraction(float(v)) for v in row] for row in K1]
+        out = np.empty((m, q))
+        for i in range(m):
+            for c in range(q):
+                acc = x[n * q + c * m + i]
+                for j in range(n):
+                    if K1e[i][j] and x[c * n + j]:
+                        acc -= K1e[i][j] * x[c * n + j]
+                out[i, c] = float(acc)  # Fraction -> float rounds once, correctly
+        return out
+
+
+def _scaled_ints(mats: tuple[np.ndarray, ...]) -> tuple[list[list[list[int]]], int]:
+    """Every entry of ``mats`` times ``2**T`` as an exact int, one T for all (dyadic floats)."""
+    ratios = [[[float(v).as_integer_ratio() for v in row] for row in M] for M in mats]
+    T = max((d.bit_length() - 1 for R in ratios for row in R for _, d in row), default=0)
+    return [[[num << (T - d.bit_length() + 1) for num, d in row] for row in R] for R in ratios], T
+
+
+def _regulator_rows(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, S_v: np.ndarray, C_v: np.ndarray
+) -> tuple[_Rows, list[int], int]:
+    """The equations (15) as exact integer sparse rows over ``vec X`` (column-major), ``vec U``.
+
+    Row (r, c), r < n: ``sum_j X_rj S_jc - A_rj X_jc - B_rj U_jc = 0``; row (r, c), r < p:
+    ``sum_j C_rj X_jc + D_rj U_jc = (C_v)_rc``. All inputs are scaled by one power of two, so
+    every coefficient (e.g. ``S_cc - A_rr``) is an exact integer, never a rounded float.
     """
     n, m = B.shape
+    p = C.shape[0]
     q = S_v.shape[0]
-    Iq = np.eye(q)
-    top = np.hstack([np.kron(S_v.T, np.eye(n)) - np.kron(Iq, A), -np.kron(Iq, B)])
-    bot = np.hstack([np.kron(Iq, C), np.kron(Iq, D)])
-    M = np.vstack([top, bot])
-    rhs = np.concatenate([np.zeros(n * q), C_v.reshape(-1, order="F")])
-    sol, *_ = np.linalg.lstsq(M, rhs, rcond=None)
-    X = sol[: n * q].reshape((n, q), order="F")
-    U = sol[n * q :].reshape((m, q), order="F")
-    res = max(
-        float(np.max(np.abs(X @ S_v - A @ X - B @ U), initial=0.0)),
-        float(np.max(np.abs(C @ X + D @ U - C_v), initial=0.0)),
+    (Ai, Bi, Ci, Di, Si, Cvi), T = _scaled_ints((A, B, C, D, S_v, C_v))
+    rows: _Rows = []
+    rhs: list[int] = []
+    for c in range(q):
+        for r in range(n):
+            row: dict[int, int] = {}
+            for j in range(q):
+                if Si[j][c]:
+                    row[j * n + r] = row.get(j * n + r, 0) + Si[j][c]
+            for j in range(n):
+                if Ai[r][j]:
+                    row[c * n + j] = row.get(c * n + j, 0) - Ai[r][j]
+            for j in range(m):
+                if Bi[r][j]:
+                    row[n * q + c * m + j] = -Bi[r][j]
+            rows.append({k: v for k, v in row.items() if v})
+            rhs.append(0)
+        for r in range(p):
+            row = {c * n + j: Ci[r][j] for j in range(n) if Ci[r][j]}
+            row.update({n * q + c * m + j: Di[r][j] for j in range(m) if Di[r][j]})
+            rows.append(row)
+            rhs.append(Cvi[r][c])
+    return rows, rhs, T
+
+
+def _blocks(rows: _Rows, nvars: int) -> list[tuple[list[int], list[int]]]:
+    """Connected components of the sparsity pattern: (equation indices, unknown indices)."""
+    parent = list(range(nvars))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for row in rows:
+        keys = list(row)
+        for k in keys[1:]:
+            ra, rb = find(keys[0]), find(k)
+            if ra != rb:
+                parent[rb] = ra
+    var: dict[int, list[int]] = {}
+    for v in range(nvars):
+        var.setdefault(find(v), []).append(v)
+    eqs: dict[int, list[int]] = {root: [] for root in var}
+    for e, row in enumerate(rows):
+        if row:
+            eqs[find(next(iter(row)))].append(e)
+    return [(eqs[root], vs) for root, vs in var.items()]
+
+
+def _bareiss(M: list[list[int]], b: list[int]) -> tuple[list[int], int] | None:
+    """Exact solve of the square integer system ``M x = b`` (fraction-free elimination).
+
+    Returns ``(N, det)`` with ``x = N / det`` exactly, or None when M is singular.
+    """
+    k = len(M)
+    W = [row[:] + [bv] for row, bv in zip(M, b)]
+    prev = 1
+    for c in range(k):
+        piv = next((r for r in range(c, k) if W[r][c]), None)
+        if piv is None:
+            return None
+        W[c], W[piv] = W[piv], W[c]
+        pc = W[c]
+        for r in range(c + 1, k):
+            wr = W[r]
+            f = wr[c]
+            for j in range(c + 1, k + 1):
+                wr[j] = (wr[j] * pc[c] - f * pc[j]) // prev
+            wr[c] = 0
+        prev = pc[c]
+    det = prev
+    N = [0] * k
+    for i in range(k - 1, -1, -1):
+        acc = det * W[i][k] - sum(W[i][j] * N[j] for j in range(i + 1, k))
+        N[i], rem = divmod(acc, W[i][i])
+        if rem:  # Cramer: det * x_i is an integer; anything else is a bug
+            raise ArithmeticError("fraction-free back substitution is not exact")
+    return N, det
+
+
+def _dense(rows: _Rows, vs: list[int]) -> list[list[int]]:
+    pos = {v: t for t, v in enumerate(vs)}
+    out = [[0] * len(vs) for _ in rows]
+    for e, row in enumerate(rows):
+        for key, val in row.items():
+            out[e][pos[key]] = val
+    return out
+
+
+def _refine(rows: _Rows, rhs: list[int], vs: list[int]) -> list[Fraction]:
+    """LU of a large block refined on exact residuals; the sum of corrections is kept exact."""
+    Mi = _dense(rows, vs)
+    scale = max(abs(v) for row in Mi for v in row)
+    lu = sla.lu_factor(np.array([[v / scale for v in row] for row in Mi]))
+    x = [Fraction(0)] * len(vs)
+    for _ in range(REFINE_STEPS):
+        res = [
+            bv - sum((a * xv for a, xv in zip(row, x) if a), Fraction(0))
+            for row, bv in zip(Mi, rhs)
+        ]
+        dx = sla.lu_solve(lu, np.array([float(r / scale) for r in res]))
+        if not np.any(dx):
+            break
+        x = [xv + Fraction(float(d)) for xv, d in zip(x, dx)]
+    return x
+
+
+def _residual(rows: _Rows, rhs: list[int], T: int, x: np.ndarray) -> float:
+    """Exact max-abs residual of (15) (rows scaled by ``2**T``) at the float vector ``x``."""
+    (xs,), Tx = _scaled_ints((x.reshape(1, -1),))
+    xi = xs[0]
+    worst = max(
+        (abs(sum(a * xi[k] for k, a in row.items()) - (bv << Tx)) for row, bv in zip(rows, rhs)),
+        default=0,
     )
-    return X, U, res
+    return worst / (1 << (T + Tx))  # int / int rounds once, correctly
+
+
+def _solve_blocks(
+    rows: _Rows, rhs: list[int], blocks: list[tuple[list[int], list[int]]]
+) -> tuple[list[Fraction], str] | None:
+    """Unrounded solution block by block and the path; None if a block is non-square/singular."""
+    if any(bv for row, bv in zip(rows, rhs) if not row):
+        return None  # an equation 0 = b != 0
+    x = [Fraction(0)] * sum(len(vs) for _, vs in blocks)
+    path = "exact"
+    for eqs, vs in blocks:
+        if len(eqs) != len(vs):
+            return None
+        brows, brhs = [rows[e] for e in eqs], [rhs[e] for e in eqs]
+        if len(vs) > EXACT_LIMIT:
+            vals = _refine(brows, brhs, vs)
+            path = "refined"
+        else:
+            sol = _bareiss(_dense(brows, vs), brhs)  # homogeneous blocks too: regular => 0
+            if sol is None:
+                return None
+            vals = [Fraction(v, sol[1]) for v in sol[0]]
+        for v, val in zip(vs, vals):
+            x[v] = val
+    return x, path
+
+
+def solve_regulator(
+    A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, S_v: np.ndarray, C_v: np.ndarray
+) -> RegulatorSolution:
+    """Solve the output-regulation equations (15) for (X, U).
+
+    ``X S_v = A X + B U`` and ``0 = C X + D U - C_v`` form, vectorised column-major, the
+    Kronecker system ``[S_v^T (x) I - I (x) A, -I (x) B; I (x) C, I (x) D] [vec X; vec U] =
+    [0; vec C_v]`` of ``(n + m) q`` unknowns, q = h + p. Its sparsity pattern splits into
+    decoupled blocks (the p offset columns from the leader columns, and one block per axis
+    when every matrix is ``kron(., I_2)``). For m = p every block is square and is solved
+    exactly (integer fraction-free elimination of the inputs scaled to integers) and rounded
+    once, so X and U are the correctly rounded solution and structural zeros are exact zeros;
+    a block above :data:`EXACT_LIMIT` unknowns takes LU with iterative refinement on exact
+    residuals. Non-square (m != p) or singular systems take minimum-norm least squares.
+
+    Parameters
+    ----------
+    A, B, C, D : (n, n), (n, m), (p, n), (p, m) follower plant (5).
+    S_v, C_v : (q, q), (p, q) exosystem of (11) (:func:`exosystem`).
+
+    Returns
+    -------
+    RegulatorSolution: X (n, q), U (m, q), the exact residual at the rounded X, U, the path.
+    """
+    if not all(np.all(np.isfinite(M)) for M in (A, B, C, D, S_v, C_v)):
+        raise DesignError(
+            "regulator equations (15): A, B, C, D or the leader has non-finite entries"
+        )
+    n, m = B.shape
+    q = S_v.shape[0]
+    nvars = (n + m) * q
+    rows, rhs, T = _regulator_rows(A, B, C, D, S_v, C_v)
+    blocks = _blocks(rows, nvars)
+    solved = _solve_blocks(rows, rhs, blocks) if m == C.shape[0] else None
+    x, path = solved if solved is not None else (None, "lstsq")
+    if x is None:
+        M = np.zeros((len(rows), nvars))
+        for e, row in enumerate(rows):
+            for key, val in row.items():
+                M[e, key] = val / (1 << T)
+        xf, *_ = np.linalg.lstsq(M, np.array([bv / (1 << T) for bv in rhs]), rcond=None)
+        path, exact = "lstsq", None
+    else:
+        xf = np.array([float(v) for v in x])  # Fraction -> float rounds once, correctly
+        exact = tuple(x)
+    X = xf[: n * q].reshape((n, q), order="F")
+    U = xf[n * q :].reshape((m, q), order="F")
+    return RegulatorSolution(
+        X=X, U=U, residual=_residual(rows, rhs, T, xf), path=path, blocks=len(blocks), exact=exact
+    )
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -419,8 +673,9 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
             K1 = _gain_k1(f, scenario.design.K1)
         except (np.linalg.LinAlgError, ValueError) as exc:
             raise DesignError(f"followers[{idx}] ({f.name}): K1 design failed: {exc}") from None
-        X, U, res_eq = solve_regulator(f.A, f.B, f.C, f.D, S_v, C_v)
-        K23 = U - K1 @ X
+        reg = solve_regulator(f.A, f.B, f.C, f.D, S_v, C_v)
+        X, U, res_eq = reg.X, reg.U, reg.residual
+        K23 = reg.feedforward(K1)
         h = leader.h
         K2 = np.asarray(f.K2, dtype=float) if f.K2 is not None else K23[:, :h]
         K3 = np.asarray(f.K3, dtype=float) if f.K3 is not None else K23[:, h:]
@@ -434,7 +689,16 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
             float(np.max(np.abs(X @ S_v - (f.A + f.B @ K1) @ X - f.B @ K23u))),
             float(np.max(np.abs((f.C + f.D @ K1) @ X + f.D @ K23u - C_v))),
         )
-        checks.append(Check("regulator equations (15) residual", i, res_eq, 1e-8, res_eq < 1e-8))
+        checks.append(
+            Check(
+                "regulator equations (15) residual",
+                i,
+                res_eq,
+                1e-8,
+                res_eq < 1e-8,
+                f"path {reg.path}, {reg.blocks} decoupled blocks",
+            )
+        )
         checks.append(Check("B_c, D_c of (46) with the gains used", i, res47, 1e-3, res47 < 1e-3))
         checks.append(_schur_check("rho(A + B K1)", i, f.A + f.B @ K1))
         if law == "output":
@@ -465,6 +729,8 @@ def design(scenario: Scenario, law: Law | None = None) -> Design:
                 d=float(graph.d[idx]),
                 g=float(graph.g[idx]),
                 regulator_residual=res47,
+                regulator_path=reg.path,
+                regulator_equations_residual=res_eq,
             )
         )
 
