@@ -104,7 +104,7 @@ def measure(row: str, scen: str, steps: int) -> dict:
         observers = []
         transport = None
         if row.startswith("full"):
-            from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+            from bipform.orchestrator.transports.zenoh import ZenohTransport
 
             transport = ZenohTransport(agents_per_process=_agents_per_process(N))
             if row in ("full", "full_sealed", "full_noview", "full_live"):
@@ -113,9 +113,7 @@ def measure(row: str, scen: str, steps: int) -> dict:
                 log = Path(tempfile.mkdtemp()) / "bench.mcap"
                 seal = os.urandom(32) if row == "full_sealed" else None
                 views = row != "full_noview"
-                observers.append(
-                    McapLogger(str(log), threaded=True, seal_secret=seal, views=views)
-                )
+                observers.append(McapLogger(str(log), threaded=True, seal_secret=seal, views=views))
             if row == "full_live":
                 live, client = _live_with_client()
                 observers.append(live)

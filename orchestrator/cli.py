@@ -15,8 +15,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..agents.peer.cli_common import add_zenoh_config_args
+from ..agents.peer.cli_common import add_session_args
 from ..argtypes import nonnegative_float, nonnegative_int, positive_float, positive_int
+from ..errors import BipformError, UsageError
 
 __all__ = ["main"]
 
@@ -41,8 +42,21 @@ across hosts (README.md, "Across hosts"):
 """
 
 
-class UsageError(Exception):
-    pass
+#: exit status by error type, first match wins (bipform/errors.py has the tree); anything
+#: else is an internal error: exit 1 with its type named, a traceback with --debug
+EXIT_CODES: tuple[tuple[type[BaseException], int], ...] = (
+    (UsageError, 2),
+    (BipformError, 1),
+    (OSError, 1),
+)
+
+
+def exit_code(exc: BaseException) -> int | None:
+    """The exit status of ``exc`` by its type (None: not an error bipform raises on purpose)."""
+    for kind, code in EXIT_CODES:
+        if isinstance(exc, kind):
+            return code
+    return None
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -178,30 +192,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="K",
         help="controller peers hosted per agent process (default 1)",
     )
-    r.add_argument(
-        "-e",
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="Zenoh endpoint to connect to (repeatable), e.g. a router's",
+    add_session_args(
+        r,
+        connect_help="Zenoh endpoint to connect to (repeatable), e.g. a router's",
+        listen_help="Zenoh endpoint to listen on (default tcp/127.0.0.1:<free port>)",
+        mode_help="Zenoh session mode (default peer; client: through a router)",
     )
-    r.add_argument(
-        "-l",
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="Zenoh endpoint to listen on (default tcp/127.0.0.1:<free port>)",
-    )
-    r.add_argument(
-        "-m",
-        "--mode",
-        choices=["peer", "client"],
-        default=None,
-        help="Zenoh session mode (default peer; client: through a router)",
-    )
-    add_zenoh_config_args(r)
     r.add_argument(
         "--agent-connect",
         action="append",
@@ -369,13 +365,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("ssp check", "bipform.orchestrator.ssp.parser:check_main"),
     ):
         words = name.split()
-        args0 = argv[1:] if argv[:1] == ["--debug"] else argv
+        debug = argv[:1] == ["--debug"]
+        args0 = argv[1:] if debug else argv
         if args0[: len(words)] == words:
             mod, fn = target.split(":")
             import importlib
 
+            rest = args0[len(words) :]
+            if debug and "--debug" not in rest:
+                rest = [*rest, "--debug"]  # every delegated parser takes --debug
             try:
-                return int(getattr(importlib.import_module(mod), fn)(args0[len(words) :]))
+                return int(getattr(importlib.import_module(mod), fn)(rest))
             except BrokenPipeError:  # output piped into head & co.
                 return 0
             except SystemExit as exc:  # a delegated parser's usage error: exit 2
@@ -389,20 +389,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(_dispatch(args))
-    except UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 1
     except Exception as exc:
-        from ..errors import BipformError
-
-        if args.debug:
+        code = exit_code(exc)
+        if args.debug and code != 2:
             raise
-        if isinstance(exc, (BipformError, ValueError, OSError)):
+        if code is not None:
             print(f"error: {exc}", file=sys.stderr)
-            return 1
+            return code
         print(
             f"error: unexpected {type(exc).__name__}: {exc} (run with --debug for a traceback)",
             file=sys.stderr,
@@ -467,7 +463,7 @@ def load_resolved(spec: str, *, quiet: bool = False):
         sc = resolve_scenario(sc)
         if not quiet:
             for f in sc.followers:
-                if f.fit:
+                if f.fit and f.fmu is not None:
                     print(
                         f"{f.name}: {f.fmu.label} model {f.fmu.model}, order {f.n}, "
                         f"fit error {f.fit.get('fit_error', float('nan')):.3g}",
@@ -535,7 +531,8 @@ def _generate(args: argparse.Namespace) -> int:
         law=args.law,
         steps=args.steps,
     )
-    text = "# " + sc.description + "\n" + scenario_to_toml(sc)
+    comment = "".join(f"# {line}\n" for line in sc.description.splitlines() or [""])
+    text = comment + scenario_to_toml(sc)
     if args.out:
         Path(args.out).write_text(text, encoding="utf-8")
         print(
@@ -578,7 +575,7 @@ def make_transport(args: argparse.Namespace):
         if opt("inject") is not None or opt("agent_inject") is not None:
             raise UsageError("--inject / --agent-inject need --transport zenoh (messages to delay)")
         return LocalTransport()
-    from .transports.zenoh_transport import ZenohTransport
+    from .transports.zenoh import ZenohTransport
 
     inject, agent_inject = _inject_options(args)
     link_policy = None
@@ -621,8 +618,8 @@ def _inject_options(
     given = opt("agent_inject")
     if text is None and not given:
         return None, None
+    from ..agents.peer.faults import InjectSpec
     from ..agents.peer.main import parse_agent_ids
-    from ..agents.peer.runtime import InjectSpec
 
     try:
         spec = InjectSpec.parse(text, source=source)

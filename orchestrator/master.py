@@ -32,6 +32,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +44,7 @@ from ..errors import BipformError
 from . import scratch
 from .observers import FmuInfo, Observer, RunInfo, RunResult, StepRecord, formation_converged
 from .plants.fmu import FmuPlant, Plant, PlantBatch, fmu_variables, read_fmu_description
-from .transport import AgentReply, ControllerTransport, LocalTransport, RunSetup
+from .transport import AgentReply, ControllerTransport, RunSetup
 
 __all__ = [
     "CertificateError",
@@ -150,7 +151,7 @@ def build_plants(
     out = default_fmu_dir() if fmu_dir is None else Path(fmu_dir)
     out.mkdir(parents=True, exist_ok=True)
 
-    def target(name: str, *matrices: np.ndarray, **settings: object) -> Path:
+    def target(name: str, *matrices: Any, **settings: object) -> Path:
         if not addressed:
             return out / f"{name}.fmu"
         key = plant_fmu_key(*matrices, **settings)  # type: ignore[arg-type]
@@ -274,7 +275,7 @@ def run(
     *,
     law: Law | None = None,
     steps: int | None = None,
-    transport: ControllerTransport | None = None,
+    transport: ControllerTransport,
     observers: Sequence[Observer] = (),
     participants: Participants | None = None,
     fmu_dir: str | Path | None = None,
@@ -293,7 +294,8 @@ def run(
     observers have been finished with it). Set-up errors (spec, certificate, FMU build)
     raise before any observer starts. ``plant_factory`` is handed to :func:`build_plants`.
     A transport with a ``prepare(setup)`` method gets it called before the plants' setup
-    (the Zenoh transport opens its session there, which remote plants use).
+    (the Zenoh transport opens its session there, which remote plants use). ``transport``
+    is explicit: the in-memory :class:`LocalTransport` is for tests, never a default.
     ``on_phase(name, detail)`` is told what the run is doing before its first step: "build"
     (the FMUs), "start" (the controllers, joining) and "step" (the lock-step loop starts: the
     instant the rate ``RunResult.steps_per_second`` is measured from).
@@ -320,7 +322,8 @@ def run(
             + (f" (+{len(bad) - 6} more)" if len(bad) > 6 else "")
             + " -- use --force to run anyway"
         )
-    transport = transport or LocalTransport()
+    if transport is None:
+        raise TypeError("run(): transport is required (LocalTransport() for the in-memory one)")
     run_id = run_id or new_run_id(scenario.name)
     secret = secret if secret is not None else os.urandom(32)
     with scratch.run_scratch(run_id):

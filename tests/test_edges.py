@@ -184,13 +184,15 @@ def test_recover_rewrites_the_readable_part_of_a_cut_log(tmp_path, small_scenari
     assert "bipform recover" in rep["completeness"].detail
 
     rec = recover_log(cut, tmp_path / "fixed.mcap")
-    assert rec.messages == log_cut.message_count and rec.steps == log_cut.steps_seen
+    # every message is kept: the signals, the Foxglove views and (in a sealed log) the seals
+    kept = log_cut.message_count + sum(log_cut.views.values()) + log_cut.seals
+    assert rec.messages == kept and rec.steps == log_cut.steps_seen
     with open(tmp_path / "fixed.mcap", "rb") as f:  # complete and indexed: every reader opens it
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None and summary.chunk_indexes
         msgs = list(reader.iter_messages())
-    assert len(msgs) == log_cut.message_count
+    assert len(msgs) == kept
     fixed = read_log(tmp_path / "fixed.mcap")
     assert not fixed.truncated and not fixed.problems
     assert fixed.complete_steps() == log_cut.complete_steps()
@@ -286,21 +288,22 @@ def test_a_file_that_is_not_an_fmu_is_named(tmp_path, content, message):
 
 
 def test_key_files_binary_or_readable_by_others_are_refused(tmp_path):
-    from bipform.agents.peer.main import load_secret
+    from bipform.agents.peer.keyring import ProcessKey
+    from bipform.agents.peer.main import load_process_key
 
-    secret = bytes(range(32))
+    key = ProcessKey("run1", "agents/1", bytes(range(32)))
     good = tmp_path / "run.key"
-    good.write_text(secret.hex() + "\n")
+    good.write_text(key.to_text())
     good.chmod(0o600)
-    assert load_secret(good) == secret
+    assert load_process_key(good).secret == key.secret
     good.chmod(0o644)
     with pytest.raises(BipformError, match=r"permissions 0644 are too open.*chmod 600"):
-        load_secret(good)
+        load_process_key(good)
     binary = tmp_path / "bin.key"
     binary.write_bytes(bytes(range(256)))
     binary.chmod(0o600)
     with pytest.raises(BipformError, match=r"not a key file: .*binary data \(byte 128 is 0x80\)"):
-        load_secret(binary)
+        load_process_key(binary)
 
 
 # -- FMU cache and temporary folders ----------------------------------------------------------
@@ -467,7 +470,8 @@ def test_cli_refuses_to_overwrite_a_log_and_leaves_nothing_behind(tmp_path):
     third = _bipform(*base, "--run-id", "third-1", "--overwrite", env=_env(tmp))
     assert third.returncode == 0, third.stderr
     assert read_log(out).run["run_id"] == "third-1"
-    assert sorted(p.name for p in out.parent.iterdir()) == ["x.mcap"]  # no .partial left
+    # no .partial left: the log and the run's key file (its seal key)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["x.key", "x.mcap"]
     assert _scratch_left(tmp) == []  # unpacked FMUs and keys: removed
 
 

@@ -191,8 +191,9 @@ ROGUE = textwrap.dedent(
     from pathlib import Path
     import numpy as np
     import zenoh
-    from bipform.agents.peer.runtime import make_zenoh_config
-    from bipform.agents.peer.wire import Kind, Signer, secret_from_hex
+    from bipform.agents.peer.session import make_zenoh_config
+    from bipform.agents.peer.keyring import ProcessKey, join_key
+    from bipform.agents.peer.wire import Kind, Signer
 
     mode, endpoint, config, run, key_file, stop, report = sys.argv[1:8]
     out = {"opened": False, "received": 0, "sent": 0, "error": None}
@@ -202,16 +203,30 @@ ROGUE = textwrap.dedent(
         out["opened"] = True
         sub = s.declare_subscriber(f"bipform/{run}/control", lambda sample: out.__setitem__(
             "received", out["received"] + 1))
-        signer = Signer(secret_from_hex(Path(key_file).read_text()), run)
+        key = ProcessKey.from_text(Path(key_file).read_text())
+        # v2 frames MACed with the one key this process holds (its join key): the ACL must
+        # stop them before any verifier sees them
+        class OneKey:  # whatever the channel: the join key it holds
+            def key(self, channel, k=join_key(key.secret, run)):
+                return k
+
+            def receivers(self, kind, sender, subject):
+                return (0,)
+
+        signer = Signer(OneKey(), run)
         deadline = time.monotonic() + 90
         k = 0
         while not Path(stop).exists() and time.monotonic() < deadline:
             k += 1
-            # validly signed, on keys that are not this subject's: the ACL must stop them
-            s.put(f"bipform/{run}/agent/2/u", signer.floats(Kind.U, 2, 2, 10**6 + k, np.zeros(6)))
-            s.put(f"bipform/{run}/agent/2/eta", signer.floats(Kind.ETA, 2, 2, 10**6 + k, np.zeros(4)))
-            s.put(f"bipform/{run}/plant/3/meas", signer.floats(Kind.MEAS, 0, 3, 10**6 + k, np.zeros(4)))
-            s.put(f"bipform/{run}/fmu/6/call", signer.floats(Kind.PLANT_STEP, 0, 6, 10**6 + k, np.zeros(1)))
+            # on keys that are not this subject's: the ACL must stop them
+            for key_, kind, snd, sub, n, to in (
+                (f"bipform/{run}/agent/2/u", Kind.U, 2, 2, 6, [0]),
+                (f"bipform/{run}/agent/2/eta", Kind.ETA, 2, 2, 4, [3]),
+                (f"bipform/{run}/plant/3/meas", Kind.MEAS, 0, 3, 4, [3]),
+                (f"bipform/{run}/fmu/6/call", Kind.PLANT_STEP, 0, 6, 1, [2**31 + 6]),
+            ):
+                frame = signer.encode(kind, snd, sub, 10**6 + k, bytes(8 * n), to=to)
+                s.put(key_, frame)
             out["sent"] += 4
             time.sleep(0.02)
         s.close()
@@ -260,7 +275,7 @@ def test_mutual_tls_and_acl_through_router_equal_single_host(lab, work):
                 rogues.append((name, p))
             # an agent whose certificate the CA never signed cannot join
             rogue_agent = lab.popen(
-                "C", [*BIPFORM, "agent", "--run", run, "--agent", "2", "--mode", "client",
+                "C", [*BIPFORM, "agent", "--run", run, "--agent", "1", "--mode", "client",
                       "-e", ep, "-c", client, "--join-timeout", "5", "--key-file", key],
                 cwd=certs["rogue"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             )  # fmt: skip
@@ -387,7 +402,7 @@ def test_remote_plants_with_feedthrough_and_the_leader_equal_local(tmp_path):
     from bipform.orchestrator.master import run
     from bipform.orchestrator.spec import load_scenario, scenario_to_toml
     from bipform.orchestrator.transport import LocalTransport
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
 
     gen = generate_scenario(4, 3, feedthrough=2, steps=60)
     spec = tmp_path / "gen.toml"
@@ -436,7 +451,7 @@ def _one_remote(tmp_path, name="vehicle3", **kw):
     from bipform.orchestrator.master import build_plants
     from bipform.orchestrator.spec import load_scenario
     from bipform.orchestrator.transport import RunSetup
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
 
     sc = load_scenario(SPECS / "paper_example.toml")
     procs: list = []
@@ -501,9 +516,9 @@ def test_plant_host_with_another_fmu_is_refused_naming_both_hashes(tmp_path):
 # -- loopback: router, user-password, ACL, config layering ------------------------------------
 @pytest.mark.zenoh
 def test_user_password_and_acl_on_a_router_block_a_forged_put(tmp_path, monkeypatch):
-    from bipform.agents.peer.runtime import make_zenoh_config
+    from bipform.agents.peer.session import make_zenoh_config
     from bipform.orchestrator.transports.router import Router
-    from bipform.orchestrator.transports.zenoh_transport import free_port
+    from bipform.orchestrator.transports.zenoh import free_port
 
     monkeypatch.chdir(tmp_path)  # the configs' relative credentials.txt
     (tmp_path / "credentials.txt").write_text("orchestrator:o-pw\nagent-1:a1-pw\n")
@@ -564,7 +579,7 @@ def test_shipped_acl_file_is_acl_agents_for_six_agents():
 
 
 def test_config_files_are_layered_in_order(tmp_path):
-    from bipform.agents.peer.runtime import make_zenoh_config
+    from bipform.agents.peer.session import make_zenoh_config
 
     conf = make_zenoh_config(
         config_file=[ZCONF / "router_mtls.json5", ZCONF / "acl_agents.json5"],

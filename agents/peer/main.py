@@ -6,15 +6,18 @@
                                                  [--inject delay=MS,jitter=MS,...]
     python -m bipform.agents.peer.main ...       (the same)
 
-The agent needs only the run id, an endpoint and the run's secret: it fetches its
-configuration from the orchestrator. The secret is hex, from ``--key-file F`` or the
-environment variable ``BIPFORM_SECRET``. Connection flags follow zenoh-python's examples;
+The agent needs only the run id, an endpoint and its process's key: it fetches its
+configuration (and the keys of its links, sealed) from the orchestrator. The key is the key
+file ``bipform run`` prints next to the command (``--key-file F``; JSON, protocol 2: the
+process's own secret, never the run's), or its text read whole from an inherited file
+descriptor (``--key-fd N``, how ``bipform run`` hands it to the agents it spawns), or from
+the environment variable ``BIPFORM_SECRET``. Connection flags follow zenoh-python's examples;
 without ``-c`` the session is a peer with multicast scouting off, listening on an ephemeral
 port on loopback when every ``--connect`` endpoint is loopback (all interfaces otherwise).
 
 ``--inject SPEC`` (default ``$BIPFORM_INJECT``) is fault injection for tests and robustness
 demonstrations: this process's outgoing messages are delayed, reordered and duplicated
-(:class:`~bipform.agents.peer.runtime.InjectSpec`); off by default.
+(:class:`~bipform.agents.peer.faults.InjectSpec`); off by default.
 
 Exit status: 0 the run ended normally, 1 runtime error (``error: ...`` on stderr), 2 usage,
 128 + signal when stopped by SIGINT / SIGTERM.
@@ -30,14 +33,16 @@ from pathlib import Path
 
 from ...argtypes import positive_float
 from ...errors import BipformError
-from .cli_common import add_session_args, serve
+from .cli_common import add_session_args, require_endpoint, serve, zenoh_config_from_args
+from .faults import INJECT_ENV
+from .keyring import ProcessKey
 from .keys import validate_run_id
-from .wire import secret_from_hex
 
-__all__ = ["agent_main", "build_parser", "parse_agent_ids", "load_secret", "SECRET_ENV"]
+__all__ = ["agent_main", "build_parser", "parse_agent_ids", "load_process_key", "SECRET_ENV"]
 
 SECRET_ENV = "BIPFORM_SECRET"
-INJECT_ENV = "BIPFORM_INJECT"  # = runtime.INJECT_ENV (runtime imports zenoh: not here)
+#: ``--step-path`` when not given (ZenohTransport sets it for the agents it spawns)
+STEP_PATH_ENV = "BIPFORM_STEP_PATH"
 
 
 def parse_agent_ids(text: str) -> list[int]:
@@ -83,7 +88,14 @@ def build_parser(prog: str = "bipform agent") -> argparse.ArgumentParser:
         "--key-file",
         default=None,
         metavar="F",
-        help=f"file holding the run secret as hex (default: ${SECRET_ENV})",
+        help="this process's key file (written by bipform run; holds no run secret)",
+    )
+    p.add_argument(
+        "--key-fd",
+        type=int,
+        default=None,
+        metavar="N",
+        help="read the key from the inherited file descriptor N (how bipform run passes it)",
     )
     p.add_argument(
         "--join-timeout",
@@ -106,16 +118,28 @@ def build_parser(prog: str = "bipform agent") -> argparse.ArgumentParser:
         "[,reorder=P][,duplicate=P][,seed=S][,stop=K[,resume=MS]] or off "
         f"(default: ${INJECT_ENV}, else off)",
     )
+    p.add_argument(
+        "--step-path",
+        choices=("direct", "worker"),
+        default=None,
+        help="where MEAS / ETA are handled once the run started: in the Zenoh callback "
+        f"(direct, the default) or on the worker thread (default: ${STEP_PATH_ENV}, else direct)",
+    )
     p.add_argument("--quiet", "-q", action="store_true", help="no progress lines")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
 
 
-def load_secret(key_file: str | os.PathLike[str] | None) -> bytes:
-    """The run secret from ``key_file`` (hex), else from ``$BIPFORM_SECRET``.
+def load_process_key(
+    key_file: str | os.PathLike[str] | None, key_fd: int | None = None
+) -> ProcessKey:
+    """This process's key (protocol v2): from ``key_file``, else read whole from the inherited
+    file descriptor ``key_fd`` (how ``bipform run`` hands it to the processes it spawns), else
+    from ``$BIPFORM_SECRET`` (the key file's text).
 
-    Raises ValueError (usage: no secret, not hex) or BipformError (unreadable or binary file,
-    or a file that group or others may read: refused, as ssh refuses such a private key)."""
+    Raises ValueError (usage: no key, not a key file) or BipformError (unreadable or binary
+    file, or a file that group or others may read: refused, as ssh refuses such a private
+    key)."""
     if key_file is not None:
         path = Path(key_file)
         try:
@@ -125,33 +149,40 @@ def load_secret(key_file: str | os.PathLike[str] | None) -> bytes:
             raise BipformError(f"--key-file {path}: cannot read: {exc.strerror or exc}") from None
         if os.name == "posix" and st.st_mode & 0o077:
             raise BipformError(
-                f"--key-file {path}: permissions {st.st_mode & 0o777:04o} are too open: the run "
-                f"secret must be readable by its owner only (chmod 600 {path}); refused, as "
-                "ssh refuses such a key"
+                f"--key-file {path}: permissions {st.st_mode & 0o777:04o} are too open: the "
+                f"process key must be readable by its owner only (chmod 600 {path}); refused, "
+                "as ssh refuses such a key"
             )
         try:
-            text = raw.decode("ascii")
+            text = raw.decode("utf-8")
         except UnicodeDecodeError as exc:
             raise BipformError(
-                f"--key-file {path}: not a key file: expected the run secret as hex text, "
-                f"found binary data (byte {exc.start} is 0x{raw[exc.start]:02x})"
+                f"--key-file {path}: not a key file: expected the JSON key file bipform run "
+                f"writes, found binary data (byte {exc.start} is 0x{raw[exc.start]:02x})"
             ) from None
-        return secret_from_hex(text, source=f"--key-file {path}")
+        return ProcessKey.from_text(text, source=f"--key-file {path}")
+    if key_fd is not None:
+        try:
+            with os.fdopen(key_fd, "rb", closefd=True) as f:
+                text = f.read(1 << 16).decode("utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise BipformError(f"--key-fd {key_fd}: {exc}") from exc
+        return ProcessKey.from_text(text, source=f"--key-fd {key_fd}")
     env = os.environ.get(SECRET_ENV)
     if env is None:
-        raise ValueError(f"no run secret: pass --key-file F or set {SECRET_ENV} (hex)")
-    return secret_from_hex(env, source=SECRET_ENV)
+        raise ValueError("no key: pass --key-file F (the key file bipform run wrote)")
+    return ProcessKey.from_text(env, source=SECRET_ENV)
 
 
-def _secret(args: argparse.Namespace) -> bytes:
-    return load_secret(args.key_file)
+def _key(args: argparse.Namespace) -> ProcessKey:
+    return load_process_key(args.key_file, args.key_fd)
 
 
 def _parse_inject(text: str | None, source: str):
     """The InjectSpec of ``text`` (None: off); ValueError on a bad spec."""
     if text is None or text.strip().lower() in ("", "off", "none"):
         return None
-    from .runtime import InjectSpec
+    from .faults import InjectSpec
 
     return InjectSpec.parse(text, source=source)
 
@@ -165,14 +196,20 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
         ids = parse_agent_ids(args.agent)
         if args.join_timeout <= 0:
             raise ValueError("--join-timeout: expected a positive number of seconds")
-        if not args.connect and args.config is None and not args.multicast:
+        require_endpoint(args)
+        key = _key(args)
+        key.check_run(args.run, source="key")
+        if key.role != "agents" or not set(ids) <= key.ids:
             raise ValueError(
-                "--connect ENDPOINT is required (or -c CONFIG, or --multicast-scouting)"
+                f"key: the key of process {key.process!r} cannot host agents "
+                f"{','.join(map(str, ids))}"
             )
-        secret = _secret(args)
         inject_text = args.inject if args.inject is not None else os.environ.get(INJECT_ENV)
         source = "--inject" if args.inject is not None else INJECT_ENV
         inject = _parse_inject(inject_text, source)
+        step_path = args.step_path or os.environ.get(STEP_PATH_ENV) or "direct"
+        if step_path not in ("direct", "worker"):
+            raise ValueError(f"{STEP_PATH_ENV}: expected direct or worker, got {step_path!r}")
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -181,30 +218,21 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
         return 1
 
     # imported here so that usage errors stay fast and zenoh-free
-    from .runtime import PeerProcess, default_listen, make_zenoh_config
+    from .runtime import PeerProcess
 
     try:
-        listen = args.listen
-        mode = args.mode or "peer"
-        if listen is None and args.config is None and mode == "peer":
-            listen = default_listen(args.connect)
-        conf = make_zenoh_config(
-            mode=args.mode,
-            connect=args.connect,
-            listen=listen,
-            config_file=args.config,
-            multicast_scouting=args.multicast,
-        )
+        conf = zenoh_config_from_args(args)
         log = (lambda msg: None) if args.quiet else None
         proc = PeerProcess(
             args.run,
             ids,
-            secret,
+            key,
             config=conf,
             join_timeout=args.join_timeout,
             log=log,
             host_name=args.host_name,
             inject=inject,
+            step_path=step_path,
         )
     except BipformError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -214,4 +242,10 @@ def agent_main(argv: Sequence[str] | None = None, *, prog: str = "bipform agent"
 
 
 if __name__ == "__main__":
-    sys.exit(agent_main(prog="python -m bipform.agents.peer.main"))
+    code = agent_main(prog="python -m bipform.agents.peer.main")
+    # the session is closed and every output flushed: skip the interpreter's teardown, where
+    # zenoh's runtime can take seconds (measured up to 2 s), longer than an orchestrator's
+    # grace after stop
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -1211,6 +1211,7 @@ def _check_authentic(c: _Ctx) -> Check:
     figure, detail = rep.verdict()
     return Check("authentic", rep.ok, figure, detail, value=float(rep.steps - 1))
 
+
 def _check_integrity(c: _Ctx) -> Check:
     bad = list(c.log.integrity)
     bad += [p for p in c.log.problems if "CRC" in p or "crc" in p]

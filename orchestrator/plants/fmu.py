@@ -322,12 +322,19 @@ class FmuPlant:
         self._vr_y = [vr for vr, *_ in resolved["output"]]
         self._vr_x = [vr for vr, *_ in resolved["state"]]
         self._resolved = resolved
+        counts = tuple(
+            sum(len(lab) for *_, lab in resolved[w]) for w in ("input", "output", "state")
+        )
         if sizes is not None:
-            nu, ny, nx = sizes
-        else:
-            nu, ny, nx = (
-                sum(len(lab) for *_, lab in resolved[w]) for w in ("input", "output", "state")
-            )
+            # the native batch stepper trusts these counts: each must be what the variables hold
+            for what, got, want in zip(("inputs", "outputs", "states"), sizes, counts):
+                if isinstance(got, bool) or not isinstance(got, int) or got != want:
+                    raise ParticipantError(
+                        f"{name}: sizes: {got!r} values for the {what} of {self.path.name}, "
+                        f"expected {want}",
+                        participant=name,
+                    )
+        nu, ny, nx = counts
         self.nu, self.ny, self.nx = nu, ny, nx
         #: one label per output value, then per state value (non-finite value errors)
         if sizes is not None:
@@ -829,6 +836,9 @@ class PlantBatch:
             e.u = self._u.ctypes.data + u * self._u.itemsize
             e.o = self._o.ctypes.data + o * self._o.itemsize
         self._batched = batched
+        # the FMU instances the entries' handles belong to: a plant terminated (handles freed)
+        # or set up again since is refused before the C stepper could call a freed handle
+        self._slaves = [p._slave for p in batched]
         self._lib: Any = lib
         self._failure = _BatchFailure()
         self._args = (ctypes.addressof(self._entries), ctypes.addressof(self._failure))
@@ -908,6 +918,15 @@ class PlantBatch:
     def _native(self, phase: Any, run: _Run, *step: int) -> None:
         """One phase of the batched stepper on ``run``: the first failing FMU raises its error."""
         entries, failure = self._args
+        slaves = self._slaves
+        for n in range(run.lo, run.hi):
+            p = self._batched[n]
+            if p._slave is None or p._slave is not slaves[n]:
+                raise ParticipantError(
+                    f"{p.name}: the batch stepper holds FMU handles that were freed "
+                    "(the plant was terminated or set up again after the PlantBatch was made)",
+                    participant=p.name,
+                )
         if phase(entries, run.lo, run.hi, *step, failure):
             f = self._failure
             plant = self._batched[int(f.index)]

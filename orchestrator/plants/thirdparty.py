@@ -505,12 +505,11 @@ def check_follower_plant(follower: Follower, Ts: float | None = None) -> PlantIn
     problems: list[str] = []
     found: list[tuple[str, FmuInspection]] = []
     if ref.system is None:
-        parts = [
+        parts: list[tuple[str, str, Sequence[str], Sequence[str], Sequence[str], list[str]]] = [
             ("", ref.path, ref.inputs, ref.outputs, ref.states, [k for k, _ in ref.parameters])
         ]
     else:
         sysm = ref.system
-        parts = []
         extra = [k for k, _ in ref.parameters]
         for c in sysm.components:
 
@@ -865,6 +864,7 @@ def _run_all(
     pulses = []
     for j in range(m):
         pair = []
+        assert rig.f.fmu is not None  # only FMU followers are identified
         for s in (1.0, -1.0):
             U = base_U.copy()
             U[0, j] += s * a[j]
@@ -1287,6 +1287,7 @@ def inspect_main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--no-load", action="store_true", help="do not try to load this platform's binary"
     )
+    ap.add_argument("--debug", action="store_true", help="show tracebacks")
     try:
         args = ap.parse_args(list(argv) if argv is not None else None)
     except SystemExit as exc:
@@ -1294,6 +1295,10 @@ def inspect_main(argv: Sequence[str] | None = None) -> int:
     try:
         ins = inspect_fmu(args.fmu, load=not args.no_load)
     except BipformError as exc:
+        if args.debug:
+            import traceback
+
+            traceback.print_exc()
         print(f"error: {exc}", file=sys.stderr)
         return 1
     if args.json:
