@@ -396,10 +396,14 @@ def _run(
     pending: list[tuple[int, np.ndarray, list, list, Sequence[AgentReply]]] = []
     last_e: list[np.ndarray] | None = None
 
+    # observers of pending[0] already given it: complete() resumes there after an interrupt
+    # (Ctrl-C, SIGTERM) that lands inside it, so no completed step is lost or logged twice
+    given = [0]
+
     def complete() -> None:
         nonlocal last_e
         while pending:
-            k, r, pre, ys, replies = pending.pop(0)
+            k, r, pre, ys, replies = pending[0]
             yr = Cr @ r
             e = [y - di * yr - de for y, di, de in zip(ys, d, deltas)]
             rec = StepRecord(
@@ -413,8 +417,11 @@ def _run(
                 e=e,
             )
             last_e = e
-            for ob in started:
-                ob.step_complete(rec.k, rec)
+            while given[0] < len(started):
+                started[given[0]].step_complete(rec.k, rec)
+                given[0] += 1
+            given[0] = 0
+            pending.pop(0)
 
     result = RunResult(status="error", completed=0)
     k = 0

@@ -92,9 +92,10 @@ def test_numeric_options_are_usage_errors_at_parse_time(argv, option, capsys):
 
 def test_run_refuses_a_non_positive_step_count_from_the_library(paper):
     from bipform.orchestrator.master import run
+    from bipform.orchestrator.transport import LocalTransport
 
     with pytest.raises(BipformError, match="steps: expected a positive number of steps, got -3"):
-        run(paper, steps=-3)
+        run(paper, steps=-3, transport=LocalTransport())
 
 
 # -- atomic logs, never two runs in one file ---------------------------------------------------
@@ -384,6 +385,7 @@ def test_readmes_generated_scenario_takes_its_steps_from_the_certificate():
 def test_progress_shows_the_start_up_and_the_summarys_rate(paper, tmp_path):
     from bipform.orchestrator.master import run
     from bipform.orchestrator.progress import ProgressBar
+    from bipform.orchestrator.transport import LocalTransport
 
     stream = io.StringIO()
     bar = ProgressBar(stream, force=True)
@@ -391,6 +393,7 @@ def test_progress_shows_the_start_up_and_the_summarys_rate(paper, tmp_path):
     res = run(
         paper,
         steps=300,
+        transport=LocalTransport(),
         observers=[bar],
         fmu_dir=tmp_path / "fmus",
         on_phase=bar.phase,

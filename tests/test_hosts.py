@@ -334,9 +334,11 @@ def test_cut_link_of_plant_host_ends_run_naming_host_participant_step(lab, work)
         assert time.monotonic() < deadline, "the run did not get going: " + o.report()
         assert o.proc.poll() is None, o.report()
         time.sleep(0.2)
-        if out.exists():
+        # the log is written to OUT.<pid>-<random>.partial and renamed when the run ends
+        part = next(iter(out.parent.glob(out.name + ".*.partial")), None)
+        if part is not None:
             try:
-                steps = read_log(out).steps_seen
+                steps = read_log(part).steps_seen
             except Exception:  # a partly written header
                 steps = 0
     lab.cut("D")

@@ -13,6 +13,7 @@ from bipform.orchestrator.master import build_plants, run
 from bipform.orchestrator.spec import SpecError, load_scenario, loads_scenario
 from bipform.orchestrator.ssp.parser import SspError, read_ssp, schema_dir
 from bipform.orchestrator.ssp.writer import VARIANT_SSD, export_ssp
+from bipform.orchestrator.transport import LocalTransport
 
 pytestmark = [
     pytest.mark.fmu,
@@ -253,8 +254,8 @@ def test_round_trip_paper_example_bit_identical(paper, exported, tmp_path):
         assert "ssp" in Path(f.fmu.path).parts  # extracted from the archive, not rebuilt
         assert dict(f.fmu.parameters)["Ts"] == paper.run.Ts
     a, b = Recorder(), Recorder()
-    ra = run(paper, observers=[a], fmu_dir=tmp_path / "own")
-    rb = run(imported, observers=[b], fmu_dir=tmp_path / "imp")
+    ra = run(paper, transport=LocalTransport(), observers=[a], fmu_dir=tmp_path / "own")
+    rb = run(imported, transport=LocalTransport(), observers=[b], fmu_dir=tmp_path / "imp")
     assert ra.status == rb.status == "ok", (ra.error, rb.error)
     assert len(a.records) == len(b.records) == paper.run.steps
     assert np.array_equal([r.r for r in a.records], [r.r for r in b.records])
@@ -407,8 +408,8 @@ def test_handmade_omsimulator_style_ssp_imports_and_runs(paper, tmp_path):
     params = dict(ref.parameters)
     assert params["A[1,1]"] == f.A[0, 0] and params["x0[1]"] == f.x0[0]
     a, b = Recorder(), Recorder()
-    ra = run(paper, observers=[a], fmu_dir=tmp_path / "own", steps=60)
-    rb = run(sc, observers=[b], fmu_dir=tmp_path / "imp", steps=60)
+    ra = run(paper, transport=LocalTransport(), observers=[a], fmu_dir=tmp_path / "own", steps=60)
+    rb = run(sc, transport=LocalTransport(), observers=[b], fmu_dir=tmp_path / "imp", steps=60)
     assert ra.status == rb.status == "ok", (ra.error, rb.error)
     # the FMU's own defaults (A = I/2, B = 0, x0 = 0) would give other numbers: the
     # bindings (.ssv then inline) were applied, so the run is the paper's, bit for bit
@@ -765,8 +766,8 @@ def test_toml_and_ssp_plant_systems_give_bit_identical_runs(paper, tmp_path):
     assert sys_t.inputs == sys_s.inputs and sys_t.outputs == sys_s.outputs
     K = 80
     a, b = Recorder(), Recorder()
-    ra = run(sc_t, observers=[a], steps=K, fmu_dir=tmp_path / "t")
-    rb = run(sc_s, observers=[b], steps=K, fmu_dir=tmp_path / "s")
+    ra = run(sc_t, transport=LocalTransport(), observers=[a], steps=K, fmu_dir=tmp_path / "t")
+    rb = run(sc_s, transport=LocalTransport(), observers=[b], steps=K, fmu_dir=tmp_path / "s")
     assert ra.status == rb.status == "ok", (ra.error, rb.error)
     for key in ("x", "y", "u", "eta", "e"):
         assert np.array_equal(stacked(a.records, key), stacked(b.records, key)), key
@@ -788,7 +789,7 @@ def test_toml_and_ssp_plant_systems_give_bit_identical_runs(paper, tmp_path):
         "vehicle1_body",
     ]
     c = Recorder()
-    rc = run(sc_b, observers=[c], steps=K, fmu_dir=tmp_path / "b")
+    rc = run(sc_b, transport=LocalTransport(), observers=[c], steps=K, fmu_dir=tmp_path / "b")
     assert rc.status == "ok", rc.error
     for key in ("x", "y", "u", "eta", "e"):
         assert np.array_equal(stacked(a.records, key), stacked(c.records, key)), key
@@ -880,8 +881,22 @@ def test_fmi3_round_trip_bit_identical(paper, tmp_path):
     assert sc.followers[0].fmu.inputs == ("u[1]", "u[2]")
     a, b = Recorder(), Recorder()
     K = 40
-    ra = run(paper, observers=[a], steps=K, fmu_dir=tmp_path / "a", fmi_version=3)
-    rb = run(sc, observers=[b], steps=K, fmu_dir=tmp_path / "b", fmi_version=3)
+    ra = run(
+        paper,
+        transport=LocalTransport(),
+        observers=[a],
+        steps=K,
+        fmu_dir=tmp_path / "a",
+        fmi_version=3,
+    )
+    rb = run(
+        sc,
+        transport=LocalTransport(),
+        observers=[b],
+        steps=K,
+        fmu_dir=tmp_path / "b",
+        fmi_version=3,
+    )
     assert ra.status == rb.status == "ok", (ra.error, rb.error)
     for key in ("x", "y", "u", "eta", "e"):
         assert np.array_equal(stacked(a.records, key), stacked(b.records, key)), key
@@ -1011,7 +1026,7 @@ def test_missing_archive_fails_when_the_plants_are_built(paper, exported, tmp_pa
     from bipform.errors import BipformError
 
     with pytest.raises(BipformError, match=r"follower vehicle1: FMU file not found: .*plants\.ssp"):
-        run(sc, steps=2, fmu_dir=tmp_path / "f")
+        run(sc, transport=LocalTransport(), steps=2, fmu_dir=tmp_path / "f")
 
 
 def test_system_level_binding_with_prefix_overrides_the_component(paper, tmp_path):
@@ -1035,8 +1050,16 @@ def test_system_level_binding_with_prefix_overrides_the_component(paper, tmp_pat
     params = sc.followers[0].fmu.parameters
     assert [v for k, v in params if k == "x0[1]"] == [f.x0[0]]  # the last binding wins
     a, b = Recorder(), Recorder()
-    assert run(paper, observers=[a], steps=20, fmu_dir=tmp_path / "a").status == "ok"
-    assert run(sc, observers=[b], steps=20, fmu_dir=tmp_path / "b").status == "ok"
+    assert (
+        run(
+            paper, transport=LocalTransport(), observers=[a], steps=20, fmu_dir=tmp_path / "a"
+        ).status
+        == "ok"
+    )
+    assert (
+        run(sc, transport=LocalTransport(), observers=[b], steps=20, fmu_dir=tmp_path / "b").status
+        == "ok"
+    )
     assert np.array_equal(stacked(a.records, "x"), stacked(b.records, "x"))
     bad = ssd.replace('prefix="body."', 'prefix="wheel."')
     _handmade_ssp(tmp_path, f, ssd=bad)

@@ -217,6 +217,7 @@ def test_external_agents_any_order_before_and_after_the_orchestrator(tmp_path):
     early_key.write_text(
         ProcessKey(run, "agents/5,6", process_secret(SECRET, run, "agents/5,6")).to_text()
     )
+    early_key.chmod(0o600)  # agents refuse a key file others may read
     logs = []
 
     def launch(argv):
@@ -803,6 +804,7 @@ def test_agent_usage_errors_exit_2(tmp_path):
     assert r.returncode == 2  # argparse: --agent is required
     bad_key = tmp_path / "k"
     bad_key.write_text("xyz")
+    bad_key.chmod(0o600)  # (a key file others may read is refused before it is parsed)
     r = _agent(["--run", "r1", "--agent", "1", "-e", "tcp/127.0.0.1:1", "--key-file", str(bad_key)])
     assert r.returncode == 2 and "--key-file" in r.stderr
     bad_key.write_text(SECRET.hex())  # a version-1 key file: refused by name

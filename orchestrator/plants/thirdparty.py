@@ -504,12 +504,14 @@ def check_follower_plant(follower: Follower, Ts: float | None = None) -> PlantIn
     label = _fmu_label(follower)
     problems: list[str] = []
     found: list[tuple[str, FmuInspection]] = []
+    parts: list[tuple[str, str, Sequence[str], Sequence[str], Sequence[str], list[str]]]
     if ref.system is None:
-        parts: list[tuple[str, str, Sequence[str], Sequence[str], Sequence[str], list[str]]] = [
+        parts = [
             ("", ref.path, ref.inputs, ref.outputs, ref.states, [k for k, _ in ref.parameters])
         ]
     else:
         sysm = ref.system
+        parts = []
         extra = [k for k, _ in ref.parameters]
         for c in sysm.components:
 
