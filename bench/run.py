@@ -229,7 +229,7 @@ def _live_with_client():
     import shutil
 
     from bipform.orchestrator.live import LiveView
-    from bipform.orchestrator.transports.zenoh_transport import free_port
+    from bipform.orchestrator.transports.zenoh import free_port
 
     node_dir = ROOT / "tests" / "node"
     node = shutil.which("node")

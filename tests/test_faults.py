@@ -52,7 +52,7 @@ TIMEOUT = 2.0  # s: the transport's per-step timeout in every run here
 # not a wait: agents exit at once when told; a loaded 2-core machine once took 4.8 s, so a
 # run's ending does not hinge on a few seconds (issue 22)
 GRACE = 20.0
-# Bounds, from the transport's documented behaviour (zenoh_transport.py: stats wait <= 1 s
+# Bounds, from the transport's documented behaviour (transports/zenoh/: stats wait <= 1 s
 # after a failure, then grace, then terminate and <= 2 s, then kill), plus 2 s of slack for
 # this shared 2-core machine.
 END_BOUND = TIMEOUT + 1.0 + GRACE + 2.0 + 2.0

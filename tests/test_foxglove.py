@@ -271,7 +271,7 @@ def live_run(node_project, tmp_path_factory, specs_dir):
     """``bipform run --live`` of the paper's example (FMUs, one Zenoh peer per agent) with a
     Foxglove WebSocket client subscribed before step 0; Ctrl-C once the client has seen the
     final state sent again."""
-    from bipform.orchestrator.transports.zenoh_transport import free_port
+    from bipform.orchestrator.transports.zenoh import free_port
 
     tmp = tmp_path_factory.mktemp("live")
     port = free_port()

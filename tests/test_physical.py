@@ -667,7 +667,7 @@ def test_non_finite_output_on_a_plant_host_is_named_alike(fmus, tmp_path):
     from bipform.agents.control.laws import agent_configs
     from bipform.orchestrator.spec import load_scenario
     from bipform.orchestrator.transport import RunSetup
-    from bipform.orchestrator.transports.zenoh_transport import ZenohTransport
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
     from test_hosts import _launcher, _reap, _text  # the plant-host helpers of test_hosts
 
     from bipform.errors import ParticipantError
