@@ -102,7 +102,9 @@ def measure(row: str, scen: str, steps: int) -> dict:
         fmu_dir = Path(tempfile.gettempdir()) / "bipform-bench-fmus" / scen
         parts = build_plants(sc, fmu_dir)
         observers = []
-        transport = None
+        from bipform.orchestrator.transport import LocalTransport
+
+        transport = LocalTransport()  # local: the controllers in this process
         if row.startswith("full"):
             from bipform.orchestrator.transports.zenoh import ZenohTransport
 
@@ -132,20 +134,27 @@ def measure(row: str, scen: str, steps: int) -> dict:
         dt = steps / res.steps_per_second
         if row == "local":
             # the FMU part of a step as the master runs it: the get, set and doStep phases of
-            # its PlantBatch over every FMU, nothing else
+            # its PlantBatch over every FMU, nothing else; timed as the libcosim row is
+            # (_chunk_timing: pinned, warmed up, the fastest of many short chunks)
             from bipform.orchestrator.plants.fmu import PlantBatch
 
             plants = [parts.leader, *parts.followers]
+            out["cpu"] = _pin_one_cpu()
             for p in plants:
                 p.setup()
             batch = PlantBatch(plants)
             u = [np.zeros(getattr(p, "nu", 0)) for p in plants]
-            t1 = time.perf_counter()
-            for k in range(steps):
-                batch.get()
-                batch.set_inputs(u)
-                batch.do_step(k)
-            out["fmu_step_us"] = (time.perf_counter() - t1) / (steps * len(plants)) * 1e6
+            k = 0
+
+            def fmu_steps(n: int) -> None:
+                nonlocal k
+                for j in range(k, k + n):
+                    batch.get()
+                    batch.set_inputs(u)
+                    batch.do_step(j)
+                k += n
+
+            out.update(_chunk_timing(fmu_steps, len(plants), prefix="fmu_"))
             for p in plants:
                 p.terminate()
     elif row == "libcosim":
@@ -157,14 +166,18 @@ def measure(row: str, scen: str, steps: int) -> dict:
         log_output_level(CosimLogLevel.ERROR)
         fmu_dir = Path(tempfile.gettempdir()) / "bipform-bench-fmus" / scen
         parts = build_plants(sc, fmu_dir)
+        # pinned before the execution starts its worker thread, so that the worker shares
+        # the CPU: each step's hand-over to it is then a switch on one core, not the wake-up
+        # of another (virtual) CPU, whose latency varied tenfold from run to run
+        out["cpu"] = _pin_one_cpu()
         ex = CosimExecution.from_step_size(round(sc.run.Ts * 1e9))
         for info in parts.fmus:
             ex.add_local_slave(CosimLocalSlave(fmu_path=info.path, instance_name=info.participant))
-        ex.step(1)
-        t0 = time.perf_counter()
-        ex.step(steps)
-        dt = time.perf_counter() - t0
-        out["fmu_step_us"] = dt / (steps * len(parts.fmus)) * 1e6
+        ex.step(1)  # initialisation
+        timing = _chunk_timing(ex.step, len(parts.fmus), prefix="fmu_")
+        out.update(timing)
+        # the row's rate is that of the fastest chunk, the figure the spread is pinned on
+        dt = steps * timing["fmu_step_us"] * len(parts.fmus) * 1e-6
     elif row in ("bare", "bare_signed"):
         sys.path.insert(0, str(ROOT / "bench"))
         import zenoh_bench  # type: ignore[import-not-found]
@@ -178,6 +191,62 @@ def measure(row: str, scen: str, steps: int) -> dict:
     out["steps_per_s"] = steps / dt
     out["us_per_agent_step"] = dt / (steps * N) * 1e6
     return out
+
+
+def _pin_one_cpu() -> int | None:
+    """Pin this thread, and the threads it starts from now on, to one CPU (the last one it
+    may run on); returns that CPU (None: the platform cannot pin)."""
+    try:
+        cpu = max(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
+    except (AttributeError, OSError):
+        return None
+    return cpu
+
+
+#: FMU-steps per timed chunk of _chunk_timing (a chunk short against a scheduler time slice)
+CHUNK_FMU_STEPS = 64
+#: FMU-steps timed by _chunk_timing in all (after a tenth as many to warm up)
+TIMED_FMU_STEPS = 100_000
+
+
+def _chunk_timing(step, n_fmus: int, *, prefix: str) -> dict:
+    """Time ``step(n)`` (advance every one of ``n_fmus`` FMUs by n lock steps) in short chunks.
+
+    The same protocol for the ``libcosim`` row and the FMU part of ``local``: the same number
+    of steps for the same FMUs, ``TIMED_FMU_STEPS / n_fmus`` of them after a tenth as many to
+    warm up, in chunks of ``CHUNK_FMU_STEPS / n_fmus`` steps (at least one), with the garbage
+    collector off. On a loaded machine a chunk is either undisturbed or preempted, so the
+    fastest chunk is the cost and the others are the load: ``<prefix>step_us`` (µs per
+    FMU-step) is the fastest chunk's, ``<prefix>step_us_median`` the median chunk's,
+    ``<prefix>step_cpu_us`` the process's CPU time per FMU-step over every chunk (all its
+    threads), ``<prefix>chunks`` and ``<prefix>chunk_steps`` the chunks' number and size.
+    """
+    import gc
+
+    chunk = max(1, CHUNK_FMU_STEPS // n_fmus)
+    n_chunks = max(1, TIMED_FMU_STEPS // (n_fmus * chunk))
+    step(max(1, n_chunks * chunk // 10))
+    wall = []
+    clock, cpu_clock = time.perf_counter, time.process_time
+    gc.disable()
+    try:
+        c0 = cpu_clock()
+        for _ in range(n_chunks):
+            t0 = clock()
+            step(chunk)
+            wall.append(clock() - t0)
+        cpu = cpu_clock() - c0
+    finally:
+        gc.enable()
+    per = 1e6 / (chunk * n_fmus)
+    return {
+        f"{prefix}step_us": min(wall) * per,
+        f"{prefix}step_us_median": statistics.median(wall) * per,
+        f"{prefix}step_cpu_us": cpu / n_chunks * per,
+        f"{prefix}chunks": n_chunks,
+        f"{prefix}chunk_steps": chunk,
+    }
 
 
 def _log_row(sc, d, steps: int, *, sealed: bool, out: dict) -> float:
@@ -327,6 +396,10 @@ def main(argv: list[str] | None = None) -> int:
                     med[extra] = statistics.median(r[extra] for r in ok)
             med.update(row=row, scenario=scen, N=ok[0]["N"], steps=ok[0]["steps"], repeats=len(ok))
             med["runs_steps_per_s"] = [round(r["steps_per_s"], 1) for r in ok]  # the spread
+            med["spread"] = max(med["runs_steps_per_s"]) / min(med["runs_steps_per_s"])
+            for extra in ("fmu_step_us_median", "fmu_step_cpu_us", "fmu_chunks", "fmu_chunk_steps"):
+                if extra in ok[0]:  # _chunk_timing's other figures (libcosim, local)
+                    med[extra] = statistics.median(r[extra] for r in ok)
             table.append(med)
             print(f"{scen:>6} {row:>10}: {med['steps_per_s']:10.1f} steps/s", file=sys.stderr)
     _print_table(table)
@@ -345,17 +418,32 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _fmu_ratio(loc: dict, lc: dict) -> str:
+    """The FMU-step cost of ``local`` over ``libcosim``: fastest chunks, median chunks, CPU."""
+    text = f"FMU-step cost local/libcosim (2/3) = {loc['fmu_step_us'] / lc['fmu_step_us']:.2f}"
+    if "fmu_step_us_median" in loc and "fmu_step_us_median" in lc:
+        text += (
+            f" (median chunks {loc['fmu_step_us_median'] / lc['fmu_step_us_median']:.2f}, "
+            f"CPU {loc['fmu_step_cpu_us'] / lc['fmu_step_cpu_us']:.2f})"
+        )
+    return text
+
+
 def _print_table(table: list[dict]) -> None:
     by = {(r["scenario"], r["row"]): r for r in table}
-    print("\n| scenario | N | row | steps/s | us / agent-step | us / FMU-step | peak RSS MB |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "\n| scenario | N | row | steps/s | spread | us / agent-step | us / FMU-step "
+        "| peak RSS MB |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for r in table:
         if "error" in r:
-            print(f"| {r['scenario']} | | {r['row']} | error: {r['error']} | | | |")
+            print(f"| {r['scenario']} | | {r['row']} | error: {r['error']} | | | | |")
             continue
         fmu = f"{r['fmu_step_us']:.2f}" if "fmu_step_us" in r else ""
+        spread = f"{r['spread']:.2f}" if "spread" in r else ""  # max/min of the repeats' rates
         print(
-            f"| {r['scenario']} | {r['N']} | {r['row']} | {r['steps_per_s']:,.0f} | "
+            f"| {r['scenario']} | {r['N']} | {r['row']} | {r['steps_per_s']:,.0f} | {spread} | "
             f"{r['us_per_agent_step']:.1f} | {fmu} | {r['peak_rss_mb']:.0f} |"
         )
     print("\nratios (same invocation):")
@@ -371,9 +459,7 @@ def _print_table(table: list[dict]) -> None:
             parts.append(f"bare_signed/bare = {signed['steps_per_s'] / bare['steps_per_s']:.2f}")
         loc, lc = by.get((scen, "local")), by.get((scen, "libcosim"))
         if loc and lc and "fmu_step_us" in loc and "fmu_step_us" in lc:
-            parts.append(
-                f"FMU-step cost local/libcosim (2/3) = {loc['fmu_step_us'] / lc['fmu_step_us']:.2f}"
-            )
+            parts.append(_fmu_ratio(loc, lc))
         nolog = by.get((scen, "full_nolog"))
         if full and nolog and "error" not in full and "error" not in nolog:
             parts.append(
