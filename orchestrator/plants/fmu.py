@@ -25,6 +25,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import itertools
+import operator
 import os
 import re
 import shutil
@@ -717,6 +718,7 @@ class _BatchFailure(ctypes.Structure):
 #: BatchFailure.call -> the call as FmuPlant names it in its errors
 _BATCH_CALLS = ("get outputs", "set inputs", "doStep")
 _HOT_LOOP = ("set_inputs", "get", "get_outputs", "do_step")
+_SLAVE = operator.attrgetter("_slave")
 
 
 @functools.cache
@@ -785,6 +787,9 @@ class _Run:
             u_at += p.nu
             o_at += p.ny + p.nx
         self.u, self.o = slice(u0, u_at), slice(o0, o_at)
+        self.plants = plants
+        #: the FMU instances the batch's entries for these plants were taken from
+        self.slaves = [p._slave for p in plants]
 
 
 class PlantBatch:
@@ -918,6 +923,17 @@ class PlantBatch:
     def _native(self, phase: Any, run: _Run, *step: int) -> None:
         """One phase of the batched stepper on ``run``: the first failing FMU raises its error."""
         entries, failure = self._args
+        # one comparison per plant in C (an FMU instance equals only itself); the loop below
+        # only names the plant
+        if list(map(_SLAVE, run.plants)) != run.slaves:
+            self._refuse_freed(run)
+        if phase(entries, run.lo, run.hi, *step, failure):
+            f = self._failure
+            plant = self._batched[int(f.index)]
+            plant._fail(_BATCH_CALLS[f.call], f.status, step[0] if step else self._k)
+
+    def _refuse_freed(self, run: _Run) -> None:
+        """Raise for the first plant of ``run`` whose FMU instance is not the batch's."""
         slaves = self._slaves
         for n in range(run.lo, run.hi):
             p = self._batched[n]
@@ -927,7 +943,3 @@ class PlantBatch:
                     "(the plant was terminated or set up again after the PlantBatch was made)",
                     participant=p.name,
                 )
-        if phase(entries, run.lo, run.hi, *step, failure):
-            f = self._failure
-            plant = self._batched[int(f.index)]
-            plant._fail(_BATCH_CALLS[f.call], f.status, step[0] if step else self._k)
