@@ -76,6 +76,8 @@ class Costs:
     inject_overhead : round trip with both ends injecting ``delay`` minus RTT minus 2 delay.
     plant : one FMU step as the master runs it (0: no plants).
     deg_remote : mean in-links per agent from other processes (extra receives, off the path).
+    fixed : what a step costs beyond these on the path (the intercept of the packed fit, less
+        RTT and wake), once per step.
     """
 
     sign_meas: float
@@ -89,6 +91,7 @@ class Costs:
     inject_overhead: float = 0.0
     plant: float = 0.0
     deg_remote: float = 0.0
+    fixed: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("sign_meas", "put", "recv", "verify_u", "agent", "handoff", "wake"):
@@ -155,7 +158,7 @@ def predict(c: Costs, lay: Layout) -> dict[str, float]:
     fanout = N * c.out
     agent = K * per_agent
     verify = N * c.verify_u + c.wake
-    path = max(fanout + link + agent + c.recv, N * (c.out + c.recv)) + verify
+    path = max(fanout + link + agent + c.recv, N * (c.out + c.recv)) + verify + c.fixed
     cpu = 0.0
     if lay.cores is not None:
         work = N * (c.out + c.recv + c.verify_u) + N * (per_agent + c.deg_remote * c.recv)
@@ -310,10 +313,10 @@ def _handoff_cost(n: int = 3000) -> float:
 
 
 # ----------------------------------------------------------------------- Zenoh microbenchmarks
-def _config(listen: list[str], connect: list[str]):
+def _config(listen: list[str], connect: list[str], mode: str = "peer"):
     from bipform.agents.peer.session import make_zenoh_config
 
-    return make_zenoh_config(mode="peer", listen=listen, connect=connect, multicast_scouting=False)
+    return make_zenoh_config(mode=mode, listen=listen, connect=connect, multicast_scouting=False)
 
 
 def peer_main(spec: dict[str, Any]) -> int:
@@ -323,7 +326,7 @@ def peer_main(spec: dict[str, Any]) -> int:
     from bipform.agents.peer.faults import Injector, InjectSpec
 
     n, size, pre = int(spec["N"]), int(spec["size"]), spec["prefix"]
-    s = zenoh.open(_config([], [spec["connect"]]))
+    s = zenoh.open(_config([], [spec["connect"]], spec.get("mode", "peer")))
     block = zenoh.CongestionControl.BLOCK
     pong = s.declare_publisher(f"{pre}/pong", congestion_control=block)
     ups = [s.declare_publisher(f"{pre}/u/{i}", congestion_control=block) for i in range(n)]
@@ -388,12 +391,17 @@ def zenoh_costs(
     rounds: int = 400,
     bursts: int = 60,
     delay_ms: float = 0.0,
+    router: str | None = None,
 ) -> dict[str, float]:
-    """RTT, put (fan-out) and receive (fan-in) costs against a peer ``spawn(argv)`` starts."""
+    """RTT, put (fan-out) and receive (fan-in) costs against a peer ``spawn(argv)`` starts;
+    ``router``: both ends are clients of the router at that endpoint (one hop between)."""
     import zenoh
 
     pre = f"msgcost/{os.getpid()}-{time.monotonic_ns() % 10**6}"
-    s = zenoh.open(_config([listen], []))
+    if router is None:
+        s = zenoh.open(_config([listen], []))
+    else:
+        s = zenoh.open(_config([], [router], "client"))
     block = zenoh.CongestionControl.BLOCK
     q: queue.SimpleQueue = queue.SimpleQueue()
     alive = threading.Event()
@@ -435,7 +443,8 @@ def zenoh_costs(
     meas = [s.declare_publisher(f"{pre}/meas/{i}", congestion_control=block) for i in range(N)]
     peer = spawn(
         [sys.executable, __file__, "--peer", json.dumps(
-            {"N": N, "size": size, "prefix": pre, "connect": listen, "delay_ms": delay_ms})]
+            {"N": N, "size": size, "prefix": pre, "connect": router or listen,
+             "delay_ms": delay_ms, "mode": "client" if router else "peer"})]
     )  # fmt: skip
     try:
         if not alive.wait(60):
@@ -497,10 +506,72 @@ def zenoh_costs(
         s.close()
 
 
+def packed_costs(Ks: list[int], steps: int, warmup: int = 30) -> dict[str, Any]:
+    """The real runtime's cost per agent-step in one packed process: ``ZenohTransport``
+    exchanges (signed, the law, no plants, no log) of a generated K-agent scenario with all K
+    agents in one spawned process, on 127.0.0.1; the median period for each K and the
+    least-squares line ``T(K) = fixed + slope K``. With one process the critical path is one
+    MEAS out, the K agent-steps in series (the orchestrator puts and gathers meanwhile), the
+    last U back and K checks of U: slope - verify_u is the agent-step."""
+    import numpy as np
+    from bipform.orchestrator.transport import RunSetup
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
+
+    med = {}
+    for K in Ks:
+        sc, configs = _scenario(K)
+        r = np.array(sc.leader.r0, dtype=float)
+        meas = [np.array(f.x0, dtype=float) for f in sc.followers]
+        tr = ZenohTransport(agents_per_process=K)
+        periods = []
+        try:
+            tr.start(RunSetup(f"msgcost-{os.getpid()}-{K}", configs, timeout=30))
+            for k in range(warmup):
+                tr.exchange(k, r, meas)
+            for k in range(warmup, warmup + steps):
+                t0 = time.perf_counter()
+                tr.exchange(k, r, meas)
+                periods.append(time.perf_counter() - t0)
+        finally:
+            tr.close()
+        med[K] = statistics.median(periods) * US
+    slope, fixed = fit_line(list(med), list(med.values()))
+    return {"period_us": {str(k): v for k, v in med.items()}, "slope": slope, "fixed": fixed}
+
+
+def fit_line(xs: list[float], ys: list[float]) -> tuple[float, float]:
+    """Least-squares ``(slope, intercept)`` of ys over xs (two points at least)."""
+    if len(xs) < 2 or len(xs) != len(ys):
+        raise ValueError(f"fit_line: need >= 2 points of (x, y), got {len(xs)} and {len(ys)}")
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    sxx = sum((x - mx) ** 2 for x in xs)
+    if sxx == 0:
+        raise ValueError("fit_line: every x is the same")
+    slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sxx
+    return slope, my - slope * mx
+
+
 def _free_endpoint() -> str:
     from bipform.orchestrator.transports.zenoh import free_port
 
     return f"tcp/127.0.0.1:{free_port()}"
+
+
+def _router_costs(N: int, size: int) -> dict[str, float]:
+    """zenoh_costs with both ends clients of a ``bipform router`` on 127.0.0.1."""
+    ep = _free_endpoint()
+    router = subprocess.Popen(
+        [sys.executable, "-m", "bipform.orchestrator.cli", "router", "-l", ep],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        line = router.stdout.readline() if router.stdout else ""
+        if not line.startswith("bipform router: ready"):
+            raise RuntimeError(f"bipform router did not start: {line!r}")
+        return zenoh_costs(N=N, size=size, listen=ep, spawn=subprocess.Popen, router=ep)
+    finally:
+        router.terminate()
+        router.wait(10)
 
 
 def _netns_rtt(N: int, size: int, rounds: int) -> dict[str, float] | str:
@@ -572,6 +643,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             N=args.agents, size=size, listen=_free_endpoint(), spawn=local, rounds=100,
             delay_ms=args.delay_ms,
         )  # fmt: skip
+    if args.router:
+        m.zenoh["lo_router"] = _router_costs(args.agents, size)
     if args.netns:
         got = _netns_rtt(args.agents, size, 400)
         if isinstance(got, str):
@@ -580,10 +653,17 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             m.zenoh["veth"] = got
     plant = _plant_cost(args.agents, args.steps) if args.plants else 0.0
     z = m.zenoh["lo"]
-    agent = (
+    agent_sum = (
         c["verify_meas"] + c["control"] + c["sign_u"] + z["put"]
         + c["deg"] * c["verify_eta"] + c["observe"] + c["sign_eta"] + z["put"] + z["recv"]
     )  # fmt: skip
+    c["agent_sum"] = agent_sum
+    agent, fixed = agent_sum, 0.0
+    packed = None
+    if args.packed:
+        packed = packed_costs([int(x) for x in args.packed.split(",")], args.steps)
+        agent = max(packed["slope"] - c["verify_u"], 0.0)
+        fixed = max(packed["fixed"] - z["rtt"] - c["handoff"], 0.0)
     costs = Costs(
         sign_meas=c["sign_meas"],
         put=z["put"],
@@ -592,12 +672,14 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         agent=agent,
         handoff=c["handoff"],
         wake=c["handoff"],
-        rtt={k: v["rtt"] for k, v in m.zenoh.items() if k != "lo_inject"},
+        rtt={k: v["rtt"] for k, v in m.zenoh.items() if k != "lo_inject"},  # lo, veth, lo_router
         inject_overhead=m.zenoh.get("lo_inject", {}).get("inject_overhead", 0.0),
         plant=plant,
         deg_remote=c["deg_remote"],
+        fixed=fixed,
     )
     return {
+        "packed": packed,
         "agents": args.agents,
         "agents_per_process": args.agents_per_process,
         "compute": m.compute,
@@ -624,6 +706,12 @@ def print_table(res: dict[str, Any]) -> None:
     k = res["costs"]
     print(f"model costs: c_out {k['sign_meas'] + k['put']:.1f}  c_agent {k['agent']:.1f}  "
           f"recv {k['recv']:.1f}  verify_u {k['verify_u']:.1f}  plant {k['plant']:.1f}")  # fmt: skip
+    if res.get("packed"):
+        pk = res["packed"]
+        pts = ", ".join(f"K={k}: {v / 1e3:.2f} ms" for k, v in pk["period_us"].items())
+        print(f"  packed process (real runtime, loopback): {pts}; slope {pk['slope']:.1f} us "
+              f"per agent, intercept {pk['fixed']:.0f} us")  # fmt: skip
+    print(f"  agent-step as the sum of its parts: {c['agent_sum']:.1f} us")
     for note in res["notes"]:
         print(f"  note: {note}")
 
@@ -635,6 +723,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--delay-ms", type=float, default=5.0, help="injected delay of the inject row (0: none)")
     p.add_argument("--netns", action="store_true", help="also across a veth pair (root)")
+    p.add_argument("--packed", default=None, metavar="K,K,..",
+                   help="also the real runtime's agent-step in one packed process of K agents "
+                   "(e.g. 6,24,96): then the model's c_agent and fixed come from this fit")  # fmt: skip
+    p.add_argument("--router", action="store_true", help="also through a bipform router")
     p.add_argument("--plants", action="store_true", help="also one FMU step (builds FMUs)")
     p.add_argument("--json", default=None, help="write the figures to this file")
     p.add_argument("--peer", default=None, help=argparse.SUPPRESS)

@@ -87,6 +87,14 @@ def split_hosts(ids: list[int], hosts: list[str]) -> dict[int, str]:
     return out
 
 
+def per_process_of(N: int, hosts: int, processes_per_host: int, most: int) -> int:
+    """Agents per process: N over ``hosts`` (0: one host) x ``processes_per_host``, at most
+    ``most`` (more processes per host then)."""
+    if N < 1 or processes_per_host < 1 or most < 1:
+        raise ValueError("per_process_of: N, processes per host and most must be >= 1")
+    return min(-(-N // (max(hosts, 1) * processes_per_host)), most)
+
+
 def summarize(periods_us: list[float]) -> dict[str, float]:
     """Median, mean and 90th percentile of per-step periods (microseconds) and the rate."""
     if not periods_us:
@@ -201,6 +209,24 @@ def one_run(lab: Any, *, N: int, hosts: int, per_process: int, delay_ms: float, 
     return result
 
 
+HDR = (
+    f"{'N':>5} {'hosts':>5} {'K':>4} {'proc':>4} {'d ms':>5} {'measured':>9} {'p90':>8} "
+    f"{'predicted':>9} {'error':>7}  terms (ms): fanout link agent fanin | path cpu   load"
+)
+
+
+def table_line(N: int, H: int, per: int, procs: int, d: float, med: float, p90: float,
+               pr: dict[str, float], ld: float) -> str:  # fmt: skip
+    """One row of the table: measured median and p90 period against the model's terms."""
+    err = (pr["T"] - med) / med
+    return (
+        f"{N:>5} {H:>5} {per:>4} {procs:>4} {d:>5g} {med / 1e3:>7.2f}ms {p90 / 1e3:>6.2f}ms "
+        f"{pr['T'] / 1e3:>7.2f}ms {err:>+7.0%}  {pr['fanout'] / 1e3:.2f} {pr['link'] / 1e3:.2f} "
+        f"{pr['agent'] / 1e3:.2f} {pr['fanin'] / 1e3:.2f} | {pr['path'] / 1e3:.2f} "
+        f"{pr['cpu'] / 1e3:.2f}  {ld:.1f}"
+    )
+
+
 def load1() -> float:
     try:
         return float(Path("/proc/loadavg").read_text().split()[0])
@@ -214,6 +240,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hosts", default="2,4")
     p.add_argument("--delays", default="0,5")
     p.add_argument("--processes-per-host", type=int, default=1)
+    p.add_argument(
+        "--max-per-process", type=int, default=48,
+        help="at most this many agents per process (default 48: the key file of a process is "
+        "named after its agent ids, and beyond ~60 ids the name is too long for the file system)",
+    )  # fmt: skip
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--warmup", type=int, default=30)
     p.add_argument("--repeat", type=int, default=3, help="runs per layout, interleaved")
@@ -221,10 +252,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cores", type=float, default=float(os.cpu_count() or 2),
                    help="cores the namespaces share (default: this machine's)")  # fmt: skip
     p.add_argument("--json", default=None, help="write the rows (results.json format) here")
+    p.add_argument("--repredict", default=None, metavar="ROWS",
+                   help="no runs: print the rows of an earlier --json output against the "
+                   "model fed by --costs")  # fmt: skip
     p.add_argument("--orchestrate", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.orchestrate is not None:
         return orchestrate(json.loads(args.orchestrate))
+    if args.repredict is not None:
+        if not args.costs:
+            p.error("--repredict needs --costs")
+        costs = msgcost.costs_from(json.loads(Path(args.costs).read_text()))
+        old = json.loads(Path(args.repredict).read_text())["rows"]
+        print(HDR)
+        errs = []
+        for r in old:
+            lay = msgcost.Layout(N=r["N"], per_process=r["per_process"],
+                                 link="veth" if r["hosts"] else "lo", delay_ms=r["delay_ms"],
+                                 cores=args.cores)  # fmt: skip
+            pr = msgcost.predict(costs, lay)
+            errs.append(abs(pr["T"] - r["period_median_us"]) / r["period_median_us"])
+            print(table_line(r["N"], r["hosts"], r["per_process"], r["processes"], r["delay_ms"],
+                             r["period_median_us"], r["period_p90_us"], pr, r["load1"]))  # fmt: skip
+        print(f"|error|: median {statistics.median(errs):.0%}, max {max(errs):.0%}")
+        return 0
 
     from netns import Lab, netns_unavailable  # type: ignore[import-not-found]
 
@@ -241,37 +292,43 @@ def main(argv: list[str] | None = None) -> int:
         print("measuring the costs first (bench/msgcost.py --netns) ...", flush=True)
         figures = msgcost.measure(argparse.Namespace(
             agents=24, agents_per_process=12, steps=300, delay_ms=max(delays), netns=True,
-            plants=False))  # fmt: skip
+            plants=False, router=False, packed="6,24,96"))  # fmt: skip
         msgcost.print_table(figures)
     costs = msgcost.costs_from(figures)
     rows = []
     logdir = Path(os.environ.get("TMPDIR", "/tmp")) / f"netns_scale-{os.getpid()}"
-    hdr = (f"{'N':>5} {'hosts':>5} {'K':>4} {'proc':>4} {'d ms':>5} {'measured':>9} "
-           f"{'p90':>8} {'predicted':>9} {'error':>7}  terms (ms): fanout link agent fanin "
-           "| path cpu   load")  # fmt: skip
     with Lab(["A", *[f"B{h}" for h in range(1, max(host_counts) + 1)]],
              tag=f"ns{os.getpid() % 10000}") as lab:  # fmt: skip
         port = 7500
         plan = []
         for N in sizes:
             for H in host_counts:
-                per = -(-N // max(H, 1) // args.processes_per_host)
+                per = per_process_of(N, H, args.processes_per_host, args.max_per_process)
                 for d in delays:
                     plan.append((N, H, per, d))
         runs: dict[tuple, list[dict[str, Any]]] = {cfg: [] for cfg in plan}
+        failed: list[str] = []
         for rep in range(args.repeat):  # interleaved: load changes hit every layout alike
             for N, H, per, d in plan:
                 port += 1
-                res = one_run(lab, N=N, hosts=H, per_process=per, delay_ms=d, steps=args.steps,
-                              warmup=args.warmup, port=port, logdir=logdir)  # fmt: skip
+                try:
+                    res = one_run(lab, N=N, hosts=H, per_process=per, delay_ms=d,
+                                  steps=args.steps, warmup=args.warmup, port=port,
+                                  logdir=logdir)  # fmt: skip
+                except RuntimeError as exc:  # recorded, the other layouts still run
+                    failed.append(f"N={N} hosts={H} K={per} d={d:g}: {exc}"[:400])
+                    print(f"  (run {rep + 1}/{args.repeat} FAILED: {failed[-1]})", flush=True)
+                    continue
                 got = summarize(res["periods_us"])
                 got["processes"] = res["processes"]
                 got["load1"] = load1()
                 runs[(N, H, per, d)].append(got)
                 print(f"  (run {rep + 1}/{args.repeat} N={N} hosts={H} d={d:g}: "
                       f"{got['median_us'] / 1e3:.2f} ms, load {got['load1']:.1f})", flush=True)
-        print(hdr, flush=True)
+        print(HDR, flush=True)
         for (N, H, per, d), got_runs in runs.items():
+            if not got_runs:
+                continue
             med = statistics.median(g["median_us"] for g in got_runs)
             p90 = statistics.median(g["p90_us"] for g in got_runs)
             ld = statistics.median(g["load1"] for g in got_runs)
@@ -280,13 +337,7 @@ def main(argv: list[str] | None = None) -> int:
                                  cores=args.cores)  # fmt: skip
             pr = msgcost.predict(costs, lay)
             err = (pr["T"] - med) / med
-            print(
-                f"{N:>5} {H:>5} {per:>4} {procs:>4} {d:>5g} {med / 1e3:>7.2f}ms "
-                f"{p90 / 1e3:>6.2f}ms {pr['T'] / 1e3:>7.2f}ms {err:>+7.0%}  "
-                f"{pr['fanout'] / 1e3:.2f} {pr['link'] / 1e3:.2f} {pr['agent'] / 1e3:.2f} "
-                f"{pr['fanin'] / 1e3:.2f} | {pr['path'] / 1e3:.2f} {pr['cpu'] / 1e3:.2f}  {ld:.1f}",
-                flush=True,
-            )
+            print(table_line(N, H, per, procs, d, med, p90, pr, ld), flush=True)
             rows.append({
                 "row": f"netns_h{H}_d{d:g}", "scenario": f"N{N}", "N": N, "steps": args.steps,
                 "hosts": H, "per_process": per, "processes": procs, "delay_ms": d,
@@ -295,11 +346,16 @@ def main(argv: list[str] | None = None) -> int:
                 "predicted_us": pr["T"], "predicted_terms_us": pr, "error": err, "load1": ld,
             })  # fmt: skip
     errs = [abs(r["error"]) for r in rows]
-    print(f"|error|: median {statistics.median(errs):.0%}, max {max(errs):.0%} over {len(rows)} runs")
+    if errs:
+        print(f"|error|: median {statistics.median(errs):.0%}, max {max(errs):.0%} "
+              f"over {len(rows)} layouts")  # fmt: skip
+    for f in failed:
+        print(f"failed: {f}")
     if args.json:
         Path(args.json).write_text(
             json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                        "host_cpus": os.cpu_count(), "costs": figures, "rows": rows},
+                        "host_cpus": os.cpu_count(), "costs": figures, "rows": rows,
+                        "failed": failed},
                        indent=1) + "\n")  # fmt: skip
     return 0
 
