@@ -126,7 +126,9 @@ class Layout:
 
     def __post_init__(self) -> None:
         if self.N < 1 or self.per_process < 1:
-            raise ValueError(f"Layout: N and per_process must be >= 1, got {self.N}, {self.per_process}")
+            raise ValueError(
+                f"Layout: N and per_process must be >= 1, got {self.N}, {self.per_process}"
+            )
         if self.delay_ms < 0:
             raise ValueError(f"Layout.delay_ms: expected >= 0, got {self.delay_ms}")
         if self.cores is not None and self.cores <= 0:
@@ -695,7 +697,10 @@ def print_table(res: dict[str, Any]) -> None:
     for name in ("sign_meas", "verify_meas", "control", "sign_u", "verify_u", "verify_eta",
                  "observe", "sign_eta", "handoff"):  # fmt: skip
         print(f"  {name:<26} {c[name]:8.1f}")
-    print(f"  {'in-links per agent':<26} {c['deg']:8.2f}  (from other processes: {c['deg_remote']:.2f})")
+    print(
+        f"  {'in-links per agent':<26} {c['deg']:8.2f}  "
+        f"(from other processes: {c['deg_remote']:.2f})"
+    )
     for link, z in res["zenoh"].items():
         line = f"  zenoh {link:<20} rtt {z['rtt']:7.1f} (p90 {z['rtt_p90']:.1f})"
         if "put" in z:
@@ -705,7 +710,8 @@ def print_table(res: dict[str, Any]) -> None:
         print(line)
     k = res["costs"]
     print(f"model costs: c_out {k['sign_meas'] + k['put']:.1f}  c_agent {k['agent']:.1f}  "
-          f"recv {k['recv']:.1f}  verify_u {k['verify_u']:.1f}  plant {k['plant']:.1f}")  # fmt: skip
+          f"recv {k['recv']:.1f}  verify_u {k['verify_u']:.1f}  "
+          f"plant {k['plant']:.1f}")  # fmt: skip
     if res.get("packed"):
         pk = res["packed"]
         pts = ", ".join(f"K={k}: {v / 1e3:.2f} ms" for k, v in pk["period_us"].items())
@@ -721,11 +727,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--agents", type=int, default=24)
     p.add_argument("--agents-per-process", type=int, default=12)
     p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--delay-ms", type=float, default=5.0, help="injected delay of the inject row (0: none)")
+    p.add_argument(
+        "--delay-ms", type=float, default=5.0, help="injected delay of the inject row (0: none)"
+    )
     p.add_argument("--netns", action="store_true", help="also across a veth pair (root)")
     p.add_argument("--packed", default=None, metavar="K,K,..",
                    help="also the real runtime's agent-step in one packed process of K agents "
-                   "(e.g. 6,24,96): then the model's c_agent and fixed come from this fit")  # fmt: skip
+                   "(e.g. 6,24,96): then the model's c_agent and fixed come from "
+                   "this fit")  # fmt: skip
     p.add_argument("--router", action="store_true", help="also through a bipform router")
     p.add_argument("--plants", action="store_true", help="also one FMU step (builds FMUs)")
     p.add_argument("--json", default=None, help="write the figures to this file")

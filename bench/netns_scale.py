@@ -11,7 +11,8 @@ namespace its ``--host-name`` names, the N agents split evenly over the hosts an
 veth on a bridge (tests/netns.py): every message between hosts crosses two veth pairs and the
 bridge. ``--hosts 0`` puts the agents in A itself (loopback). Each run times ``--steps``
 ``exchange`` calls (the real signed step: r and MEAS out, every agent's U in, ETAs between
-hosts) after ``--warmup`` steps, ``--repeat`` times (the layouts interleaved; medians), with fixed r and x (no plants, no log), and with ``--inject
+hosts) after ``--warmup`` steps, ``--repeat`` times (the layouts interleaved; medians),
+with fixed r and x (no plants, no log), and with ``--inject
 delay=d`` on every process's outgoing messages for each ``--delays`` d (milliseconds).
 
 Every run prints measured and predicted period (the model of bench/msgcost.py, fed by its
@@ -136,9 +137,11 @@ def orchestrate(spec: dict[str, Any]) -> int:
         join_timeout=300,
         multicast_scouting=False,
     )
+    # a loaded shared host starves processes for seconds: a silent agent would abort the run
+    tr.alive_timeout = float(spec.get("alive_timeout", 30.0))
     r = np.array(sc.leader.r0, dtype=float)
     meas = [np.array(f.x0, dtype=float) for f in sc.followers]
-    periods = []
+    periods: list[float] = []
     try:
         tr.start(RunSetup(f"scale-{os.getpid()}", configs, timeout=60))
         for k in range(int(spec["warmup"])):
@@ -273,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
             pr = msgcost.predict(costs, lay)
             errs.append(abs(pr["T"] - r["period_median_us"]) / r["period_median_us"])
             print(table_line(r["N"], r["hosts"], r["per_process"], r["processes"], r["delay_ms"],
-                             r["period_median_us"], r["period_p90_us"], pr, r["load1"]))  # fmt: skip
+                             r["period_median_us"], r["period_p90_us"], pr,
+                             r["load1"]))  # fmt: skip
         print(f"|error|: median {statistics.median(errs):.0%}, max {max(errs):.0%}")
         return 0
 
@@ -323,8 +327,11 @@ def main(argv: list[str] | None = None) -> int:
                 got["processes"] = res["processes"]
                 got["load1"] = load1()
                 runs[(N, H, per, d)].append(got)
-                print(f"  (run {rep + 1}/{args.repeat} N={N} hosts={H} d={d:g}: "
-                      f"{got['median_us'] / 1e3:.2f} ms, load {got['load1']:.1f})", flush=True)
+                print(
+                    f"  (run {rep + 1}/{args.repeat} N={N} hosts={H} d={d:g}: "
+                    f"{got['median_us'] / 1e3:.2f} ms, load {got['load1']:.1f})",
+                    flush=True,
+                )
         print(HDR, flush=True)
         for (N, H, per, d), got_runs in runs.items():
             if not got_runs:
