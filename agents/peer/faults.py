@@ -135,10 +135,13 @@ class Injector:
     """Puts this process's outgoing messages late, out of order and twice (fault injection).
 
     :meth:`put` takes the key and a function that sends the message; a daemon thread calls
-    it when the message is due. The messages of one key keep their order. Counts:
-    ``messages`` (put through here), ``delayed`` (put > 0 s late), ``held_back`` (drawn for
-    reordering), ``overtaken`` (sent after a message that was put later), ``duplicated``,
-    ``max_delay_ms``.
+    it when the message is due (one heap of due times: messages put together go out
+    together, each ``delay`` after its put, never one sleep after another). The messages of
+    one key keep their order. Counts: ``messages`` (put through here), ``delayed`` (put > 0 s
+    late), ``held_back`` (drawn for reordering), ``overtaken`` (sent after a message that
+    was put later), ``duplicated``, ``max_delay_ms`` (the largest delay drawn),
+    ``late_mean_ms`` / ``late_max_ms`` (how long past its due time a send started: this
+    thread's wake-up, what the emulation adds to the delay asked for).
     """
 
     def __init__(self, spec: InjectSpec, role: str) -> None:
@@ -162,7 +165,11 @@ class Injector:
             "overtaken": 0,
             "duplicated": 0,
             "max_delay_ms": 0.0,
+            "late_mean_ms": 0.0,
+            "late_max_ms": 0.0,
         }
+        self._late_sum = 0.0  # seconds past their due time, summed over the sends
+        self._sends = 0
         self._thread = threading.Thread(target=self._run, name="bipform-inject", daemon=True)
         self._thread.start()
 
@@ -170,6 +177,7 @@ class Injector:
         s, rng, c = self.spec, self._rng, self.counts
         now = time.monotonic()
         with self._cv:
+            head = self._heap[0][0] if self._heap else math.inf
             d = s.delay + (rng.random() * s.jitter if s.jitter else 0.0)
             if s.reorder and rng.random() < s.reorder:
                 d += s.delay + s.jitter + 0.001
@@ -186,7 +194,8 @@ class Injector:
             if late > 0:
                 c["delayed"] += 1
                 c["max_delay_ms"] = max(c["max_delay_ms"], round(late * 1000.0, 3))
-            self._cv.notify_all()
+            if self._heap[0][0] < head:  # due before what the thread waits for: wake it
+                self._cv.notify_all()
 
     def _push(self, due: float, send: Callable[[], None]) -> None:
         heapq.heappush(self._heap, (due, self._seq, send))
@@ -210,6 +219,15 @@ class Injector:
                 if seq < self._sent_seq:
                     self.counts["overtaken"] += 1
                 self._sent_seq = max(self._sent_seq, seq)
+                # what the emulation adds on top of the delay asked for: this thread's
+                # wake-up past the due time (on the step's critical path, README
+                # "Performance"); ``wait`` is the last one, <= 0
+                c, late = self.counts, -wait
+                self._late_sum += late
+                self._sends += 1
+                c["late_mean_ms"] = round(self._late_sum / self._sends * 1000.0, 3)
+                if late * 1000.0 > c["late_max_ms"]:
+                    c["late_max_ms"] = round(late * 1000.0, 3)
             try:
                 send()
             except Exception:  # noqa: BLE001 - the session went away: nothing to send to
