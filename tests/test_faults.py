@@ -1111,7 +1111,8 @@ def test_delayed_reordered_duplicated_messages_change_nothing(work, fmu_dir, cle
     assert rejected.get("duplicate", 0) > 0, rejected  # the copies, counted and dropped
     assert set(rejected) <= {"duplicate", "stale"}, rejected  # nothing else went wrong
     assert all(rc == 0 for rc in res["returncodes"])
-    assert stats["direct_from"] == {}  # injection keeps the step path on the worker thread
+    # injection keeps direct mode (the Injector's thread does the puts): as in the clean run
+    assert set(stats["direct_from"]) == {str(i) for i in range(1, 7)}, stats["direct_from"]
     _no_orphans(o)
 
 

@@ -5,8 +5,8 @@ Each hosted agent keeps its own keys, configuration,
 :class:`~bipform.agents.peer.wire.Verifier`; the process shares one session and one worker
 thread (the thread calling :meth:`PeerProcess.run`). Until the run starts, Zenoh callbacks
 only push ``(tag, slot, bytes)`` onto a queue and every computation and every put happens
-in the worker. Once it has started (and unless fault injection or a link timeout needs the
-worker's timers), MEAS and ETA messages are handled in the Zenoh callback that delivers them
+in the worker. Once it has started (and unless a link timeout or ``--inject stop=K`` needs the
+worker), MEAS and ETA messages are handled in the Zenoh callback that delivers them
 ("direct" mode: no thread hand-off on the step path; ``step_path="worker"`` /
 ``bipform agent --step-path worker`` turns it off; the decision, its risk, its stress test
 and the figures measured are in README "Direct mode"); the worker then only handles
@@ -41,7 +41,9 @@ Step k (per hosted agent, a state machine fed by the queue or, in direct mode, t
 
 Fault injection (``inject``, :class:`InjectSpec`; off by default and then not on the path)
     an :class:`Injector` thread puts this process's messages late, out of order across keys
-    and twice; ``stop=K`` makes the process SIGSTOP itself between U(K) and eta(K+1).
+    and twice (direct mode stays on: the callbacks only hand their puts to that thread, and a
+    delayed ETA to a hosted agent comes back through the worker's queue); ``stop=K`` makes
+    the process SIGSTOP itself between U(K) and eta(K+1) (on the worker).
 
 End
     CONTROL stop -> exit 0; CONTROL abort -> exit 1; orchestrator liveliness lost -> exit 1
@@ -420,7 +422,6 @@ class PeerProcess:
             self._started
             and self.step_path == "direct"
             and not self._direct
-            and self._injector is None
             and self._stop_at is None
             and not self._timed
             and self._failure is None
