@@ -71,17 +71,13 @@ def measure(scen: str, delay_ms: float, steps: int, *, log: bool, skip: int) -> 
     res = run(sc, steps=steps, participants=parts, transport=transport, observers=observers)
     if res.status != "ok":
         raise RuntimeError(res.error)
-    t = clock.times[skip:]
-    periods = [b - a for a, b in zip(t, t[1:])]
     return {
         "scenario": scen,
         "N": sc.N,
         "delay_ms": delay_ms,
         "steps": steps,
         "log": log,
-        "period_ms": statistics.median(periods) * 1e3,
-        "mean_period_ms": statistics.fmean(periods) * 1e3,
-        "p90_period_ms": sorted(periods)[int(0.9 * len(periods))] * 1e3,
+        **_periods(clock.times, skip),
         "steps_per_s": res.steps_per_second,
     }
 
@@ -103,8 +99,12 @@ def netns_runs(delays: list[float], steps: int, repeat: int) -> dict[float, list
     message crossing a veth pair and a bridge. The period is the run's mean (its summary
     rate), d = 0 included, the repeats interleaved."""
     sys.path.insert(0, str(ROOT / "tests"))
+    import netns  # type: ignore[import-not-found]
     from netns import Lab, Orchestrated, netns_unavailable  # type: ignore[import-not-found]
 
+    # the lab starts bipform's own command lines through this file (``--bipform``), so the
+    # orchestrator's step times come back as one stdout line
+    netns.BIPFORM = (sys.executable, str(Path(__file__).resolve()), "--bipform")
     why = netns_unavailable()
     if why:
         raise SystemExit(f"error: --netns: {why}")
@@ -127,18 +127,49 @@ def netns_runs(delays: list[float], steps: int, repeat: int) -> dict[float, list
                     lab, "A", args, {"B": "B", "C": "C"}, logdir=work / f"logs-{d:g}-{rep}"
                 ).start()
                 code = o.wait(600)
-                rate = o.rate()
-                if code != 0 or not rate:
+                got = [x for x in o.stdout if x.startswith(_TIMES)]
+                if code != 0 or not got:
                     r: dict = {"error": f"exit {code}: " + " | ".join(o.stderr[-3:])}
                 else:
-                    per = 1e3 / rate
                     r = {"scenario": "paper_netns", "N": 6, "delay_ms": d, "steps": steps,
-                         "log": True, "period_ms": per, "mean_period_ms": per,
-                         "steps_per_s": rate}  # fmt: skip
+                         "log": True, "steps_per_s": o.rate(),
+                         **_periods(json.loads(got[-1][len(_TIMES):]), 20)}  # fmt: skip
                 runs[d].append(r)
                 what = r.get("error") or f"{r['period_ms']:.2f} ms"
                 print(f"netns d={d:g} ms: {what}", file=sys.stderr)
     return runs
+
+
+_TIMES = "latency-step-times "
+
+
+def _as_bipform(argv: list[str]) -> int:
+    """``latency.py --bipform ARGS``: ``bipform ARGS``; for ``run``, the monotonic time at
+    which each step reached the observers is printed as one stdout line (``_TIMES``)."""
+    from bipform.orchestrator import cli, master
+
+    if argv[:1] != ["run"]:
+        return cli.main(argv)
+    real, clock = master.run, _Clock()
+
+    def timed_run(*args, observers=(), **kwargs):  # noqa: ANN002, ANN003, ANN202
+        return real(*args, observers=[*observers, clock], **kwargs)
+
+    master.run = timed_run
+    code = cli.main(argv)
+    print(_TIMES + json.dumps(clock.times), flush=True)
+    return code
+
+
+def _periods(times: list[float], skip: int) -> dict:
+    """The median, mean and 90th percentile of the intervals between steps (ms)."""
+    t = times[skip:]
+    periods = sorted(b - a for a, b in zip(t, t[1:]))
+    return {
+        "period_ms": statistics.median(periods) * 1e3,
+        "mean_period_ms": statistics.fmean(periods) * 1e3,
+        "p90_period_ms": periods[int(0.9 * len(periods))] * 1e3,
+    }
 
 
 def _child(scen: str, delay_ms: float, steps: int, *, log: bool, skip: int) -> dict:
@@ -216,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--json", default=None, help="write the rows here")
     ap.add_argument("--merge", default=None, help="merge the rows into this results.json")
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--bipform"]:
+        return _as_bipform(argv[1:])
     args = ap.parse_args(argv)
     if args.child:
         scen, d, steps = args.child
