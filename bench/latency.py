@@ -82,15 +82,11 @@ def measure(scen: str, delay_ms: float, steps: int, *, log: bool, skip: int) -> 
     }
 
 
-_PLACEMENT = """
-[[hosts]]
-name = "B"
-agents = [1, 2, 3]
-
-[[hosts]]
-name = "C"
-agents = [4, 5, 6]
-"""
+#: agents 1-3 on host B, 4-6 on host C (the scenario's [[hosts]])
+_PLACEMENT = "".join(
+    f'\n[[hosts]]\nname = "{host}"\nagents = {list(ids)}\n'
+    for host, ids in (("B", (1, 2, 3)), ("C", (4, 5, 6)))
+)
 
 
 def netns_runs(delays: list[float], steps: int, repeat: int) -> dict[float, list[dict]]:
