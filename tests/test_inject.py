@@ -11,9 +11,12 @@ from __future__ import annotations
 
 import random
 import statistics
+import sys
 import threading
 import time
+from pathlib import Path
 
+import pytest
 from bipform.agents.peer.faults import Injector, InjectSpec
 
 D = 0.020  # s
@@ -110,3 +113,42 @@ def test_a_message_due_sooner_than_the_one_waited_for_goes_out_on_time():
     assert delay <= out["next"] - t1 < delay + 0.4, f"sent {out['next'] - t1:.3f} s after its put"
     assert out["next"] < out["held"]
     assert inj.counts["overtaken"] == 1  # "held" went out after a message put later
+
+
+@pytest.mark.zenoh
+def test_delayed_packed_run_is_bit_identical_and_stays_direct():
+    """``--inject delay`` on the orchestrator and on agents packed three to a process (so
+    ETAs between hosted agents are delayed in process too): the replies of every step are
+    the reference's, bit for bit; every agent handles its steps in the Zenoh callback
+    (direct mode); every message was held at least the delay."""
+    pytest.importorskip("zenoh")
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bipform.agents.control.laws import agent_configs
+    from bipform.orchestrator.transport import RunSetup
+    from bipform.orchestrator.transports.zenoh import ZenohTransport
+    from test_zenoh import assert_identical, closed_loop, load, reference
+
+    steps = 40
+    scenario, dsg = load("paper_example.toml")
+    ref = reference(scenario, dsg, steps)
+    tr = ZenohTransport(
+        agents="spawn",
+        agents_per_process=3,
+        inject="delay=3",
+        agent_inject="delay=3,jitter=2,seed=5",
+    )
+    try:
+        tr.start(RunSetup("delayed-packed", agent_configs(scenario, dsg), timeout=10))
+        got = closed_loop(scenario, dsg, tr, steps)
+        stats = tr.stats()
+    finally:
+        tr.close()
+    assert_identical(ref, got)
+    assert set(stats["direct_from"]) == {"1", "4"}, stats["direct_from"]  # both processes
+    inj = stats["inject"]
+    assert set(inj) == {"orchestrator", "1", "4"}, inj
+    for who, counts in inj.items():
+        assert counts["messages"] > steps and counts["delayed"] == counts["messages"], who
+        assert counts["max_delay_ms"] >= 3.0 and counts["late_max_ms"] >= 0.0, who
+    assert inj["orchestrator"]["max_delay_ms"] == 3.0
+    assert 3.0 <= inj["1"]["max_delay_ms"] <= 5.0
