@@ -421,6 +421,8 @@ ROWS = {
     "bare, signed and checked (no law)": bare_signed_row,
     "ZenohTransport.exchange": transport_row,
 }
+#: ``--rows`` names of the rows, in ROWS order
+ROW_NAMES = dict(zip(("bare", "bare_signed", "transport"), ROWS, strict=True))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -434,6 +436,11 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=0,
         help="a generated N-agent scenario instead of the paper example",
+    )
+    p.add_argument(
+        "--rows",
+        default=",".join(ROW_NAMES),
+        help="comma-separated rows to run (default: all): " + ", ".join(ROW_NAMES),
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--bare-agent", default=None, help=argparse.SUPPRESS)
@@ -450,10 +457,15 @@ def main(argv: list[str] | None = None) -> int:
             {int(j): v for j, v in spec.get("out", {}).items()},
         )
     _SCENARIO["agents"] = args.agents
+    wanted = [w.strip() for w in args.rows.split(",") if w.strip()]
+    bad = [w for w in wanted if w not in ROW_NAMES]
+    if bad or not wanted:
+        p.error(f"--rows: expected some of {', '.join(ROW_NAMES)}, got {args.rows!r}")
+    rows = {ROW_NAMES[w]: ROWS[ROW_NAMES[w]] for w in ROW_NAMES if w in wanted}
     results: dict[str, dict] = {}
-    rates: dict[str, list[float]] = {name: [] for name in ROWS}
+    rates: dict[str, list[float]] = {name: [] for name in rows}
     for _ in range(args.repeat):  # interleaved, so that load changes hit every row alike
-        for name, fn in ROWS.items():
+        for name, fn in rows.items():
             rates[name].append(fn(args.steps, args.warmup, args.agents_per_process))
     for name, runs in rates.items():
         results[name] = {"median": statistics.median(runs), "runs": runs}
@@ -463,12 +475,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"(runs: {', '.join(f'{x:.0f}' for x in runs)})",
                 flush=True,
             )
-    names = list(ROWS)
-    bare, signed, transport = (results[n]["median"] for n in names)
+    med = {w: results[n]["median"] for w, n in ROW_NAMES.items() if n in results}
     ratios = {
-        "transport / bare": transport / bare,
-        "transport / bare signed": transport / signed,
-        "bare signed / bare": signed / bare,
+        f"{a.replace('_', ' ')} / {b.replace('_', ' ')}": med[a] / med[b]
+        for a, b in (("transport", "bare"), ("transport", "bare_signed"), ("bare_signed", "bare"))
+        if a in med and b in med
     }
     graph = f"generated, {args.agents} agents" if args.agents else "paper example, 6 agents"
     layout = f"{graph}, {args.agents_per_process} per process"

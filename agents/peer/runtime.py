@@ -190,6 +190,10 @@ class PeerProcess:
         self._closing = False
         self._failure: BaseException | None = None
         self._main_events: deque[tuple[int, int, bytes]] = deque()
+        # U first (module docstring, "Step k"): with several hosted agents, every U(k) of the
+        # process goes out before any observe(k) / ETA(k+1); step k -> how many U(k) are out
+        self._defer = False
+        self._u_out: dict[int, int] = {}
 
     @property
     def name(self) -> str:
@@ -386,6 +390,8 @@ class PeerProcess:
             )
         for hosted in self._hosted:
             self._keep.append(s.liveliness().declare_token(self.keys.alive_agent(hosted.i)))
+        # link timers and stop=K keep the per-agent order (their timing is what they test)
+        self._defer = len(self._hosted) > 1 and not self._timed and self._stop_at is None
 
     def _data_callback(self, tag: int, slot: int) -> zenoh.handlers.Callback:
         """MEAS / ETA delivery: onto the queue, or (direct mode) handled right here."""
@@ -496,9 +502,18 @@ class PeerProcess:
                 return status
 
     def _beat(self) -> None:
-        """Signed liveness (specs/protocol.md 12.1): one BEAT per hosted agent."""
+        """Signed liveness (specs/protocol.md 12.1): one BEAT per hosted agent that put no U
+        since the last beat (a U is signed liveness too), so a silent agent still beats within
+        two beat periods and an agent that steps sends none."""
         self._beat_k += 1
-        for h in self._hosted:
+        with self._lock:  # the step path moves ctl.k and u_sent (direct mode: in callbacks)
+            due = []
+            for h in self._hosted:
+                mark = h.ctl.k + h.u_sent  # how many U this agent put
+                if mark == h.beat_mark:
+                    due.append(h)
+                h.beat_mark = mark
+        for h in due:
             h.pub_u.put(self.signer.json(Kind.BEAT, h.i, h.i, self._beat_k, {}))
 
     def _orchestrator_silent(self, now: float) -> int:
@@ -682,6 +697,10 @@ class PeerProcess:
                 h.u_sent = True
                 if h.timeouts:
                     h.wait_since = time.monotonic()  # the link timers of step k start
+                if self._defer and self._u_put(h, k):
+                    return
+            elif self._defer and self._u_out.get(k, 0) < len(self._hosted):
+                return  # observe(k) waits until every hosted U(k) is out
             if self._stop_at == k:
                 # --inject stop=K: once MEAS(K+1) is in (so the orchestrator has U(K)), stop
                 # this process before eta(K+1) is computed
@@ -716,6 +735,20 @@ class PeerProcess:
             if h.timeouts:
                 h.observed(k, genuine)
             self._publish_eta(h, k + 1, eta)
+
+    def _u_put(self, h: Hosted, k: int) -> bool:
+        """Count U(k) of ``h`` as out; True while another hosted agent's U(k) is still due
+        (``h``'s observe(k) waits). The last U(k) releases the observes of every hosted agent
+        (in slot order, ``h``'s last, by the caller)."""
+        out = self._u_out.get(k, 0) + 1
+        self._u_out[k] = out
+        if out < len(self._hosted):
+            return True
+        self._u_out.pop(k - 1, None)  # every observe(k-1) is done: U(k) needs eta_i(k)
+        for g in self._hosted:
+            if g is not h and g.u_sent and g.ctl.k == k:
+                self._advance(g)
+        return False
 
     # -- link policies (specs/protocol.md section 10) ---------------------------------------
     def _link_deadline(self) -> float | None:

@@ -225,7 +225,8 @@ class ZenohTransport:
         self._closed = False
         self._ctl_seq = 0
         self._ctl_lock = threading.Lock()  # the beat thread puts CONTROL too: one sequence
-        self._beats = Beats(lambda: self._control("beat"))
+        self._beats = Beats(self._beat)
+        self._measured = False  # MEAS went out since the last beat (they are signed liveness)
         self._silence = Silence(alive_timeout=2.0)
         self._pub_ctl: Any = None  # the CONTROL publisher (injected when asked)
         self._meas_sizes: list[int] = []
@@ -601,6 +602,15 @@ class ZenohTransport:
             self._pub_ctl.put(self.signer.json(Kind.CONTROL, 0, 0, seq, {"cmd": cmd, **extra}))
         return seq
 
+    def _beat(self) -> None:
+        """The beat thread's CONTROL beat (specs/protocol.md 12.1): skipped when every agent
+        was sent a signed MEAS since the last beat; plant hosts hear no MEAS, so with remote
+        plants every beat goes out."""
+        if self._measured and not self._plants.remote:
+            self._measured = False
+            return
+        self._control("beat")
+
     # -- steps -------------------------------------------------------------------------------
     def fail(self, reason: str) -> None:
         """The run failed outside the transport: ``close`` aborts the agents with ``reason``."""
@@ -632,6 +642,7 @@ class ZenohTransport:
                     f"got {'None' if mi is None else got}"
                 )
         assert self._barrier is not None
+        self._measured = True
         try:
             replies = self._barrier.exchange(
                 k,
