@@ -60,6 +60,30 @@ def _zenoh_config(listen, connect):
     return make_zenoh_config(mode="peer", listen=listen, connect=connect, multicast_scouting=False)
 
 
+#: CPU seconds per step of the last repetition's timed steps: orchestrator, then each agent
+#: process (``/proc/<pid>/stat`` utime + stime; load changes them far less than steps/s)
+LAST_CPU: list[float] = []
+_HZ = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _cpu_ticks(pids: list[int]) -> list[int]:
+    """utime + stime (clock ticks) of every pid (0 for one that is gone)."""
+    out = []
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rpartition(")")[2].split()
+            out.append(int(fields[11]) + int(fields[12]))
+        except (OSError, IndexError, ValueError):
+            out.append(0)
+    return out
+
+
+def _record_cpu(pids: list[int], before: list[int], steps: int) -> None:
+    after = _cpu_ticks(pids)
+    LAST_CPU[:] = [(b - a) / _HZ / steps for a, b in zip(before, after, strict=True)]
+
+
 # -- the bare agent process -------------------------------------------------------------------
 def bare_agent(
     run: str,
@@ -371,10 +395,14 @@ def bare_row(steps: int, warmup: int, per_process: int, signed: bool = False) ->
 
         for k in range(warmup):
             step(k)
+        pids = [os.getpid(), *(p.pid for p in procs)]
+        ticks = _cpu_ticks(pids)
         t0 = time.perf_counter()
         for k in range(warmup, warmup + steps):
             step(k)
-        return steps / (time.perf_counter() - t0)
+        rate = steps / (time.perf_counter() - t0)
+        _record_cpu(pids, ticks, steps)
+        return rate
     finally:
         pub_ctl.put(b"stop")
         for p in procs:
@@ -403,10 +431,14 @@ def transport_row(steps: int, warmup: int, per_process: int) -> float:
         )
         for k in range(warmup):
             tr.exchange(k, r, meas)
+        pids = [os.getpid(), *(p.pid for p in tr.processes)]
+        ticks = _cpu_ticks(pids)
         t0 = time.perf_counter()
         for k in range(warmup, warmup + steps):
             tr.exchange(k, r, meas)
-        return steps / (time.perf_counter() - t0)
+        rate = steps / (time.perf_counter() - t0)
+        _record_cpu(pids, ticks, steps)
+        return rate
     finally:
         tr.close()
 
@@ -464,15 +496,20 @@ def main(argv: list[str] | None = None) -> int:
     rows = {ROW_NAMES[w]: ROWS[ROW_NAMES[w]] for w in ROW_NAMES if w in wanted}
     results: dict[str, dict] = {}
     rates: dict[str, list[float]] = {name: [] for name in rows}
+    cpus: dict[str, list[list[float]]] = {name: [] for name in rows}
     for _ in range(args.repeat):  # interleaved, so that load changes hit every row alike
         for name, fn in rows.items():
             rates[name].append(fn(args.steps, args.warmup, args.agents_per_process))
+            cpus[name].append(list(LAST_CPU))
     for name, runs in rates.items():
-        results[name] = {"median": statistics.median(runs), "runs": runs}
+        # per process (orchestrator first), the median over repetitions, in us per step
+        cpu = [statistics.median(c) * 1e6 for c in zip(*cpus[name], strict=True)]
+        results[name] = {"median": statistics.median(runs), "runs": runs, "cpu_us_per_step": cpu}
         if not args.json:
             print(
                 f"{name:<40} {statistics.median(runs):8.0f} steps/s   "
-                f"(runs: {', '.join(f'{x:.0f}' for x in runs)})",
+                f"(runs: {', '.join(f'{x:.0f}' for x in runs)}; CPU us/step orchestrator "
+                f"{cpu[0]:.0f}, agent processes {' '.join(f'{c:.0f}' for c in cpu[1:])})",
                 flush=True,
             )
     med = {w: results[n]["median"] for w, n in ROW_NAMES.items() if n in results}

@@ -53,7 +53,7 @@ class Hosted:
     etas: dict[int, dict[int, np.ndarray]] = field(default_factory=dict)
     u_sent: bool = False
     ready_sent: bool = False
-    beat_mark: int = -1  # k + u_sent (U puts) at the last beat: unchanged -> BEAT due
+    beat_mark: int = 0  # k + u_sent (U puts) at the last beat: unchanged -> BEAT due
     # link policies (specs/protocol.md section 10): j -> (on_timeout, timeout s)
     timeouts: dict[int, tuple[str, float]] = field(default_factory=dict)
     wait_since: float | None = None  # when U(k) was put with eta_j(k) of a timed link missing
