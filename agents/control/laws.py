@@ -284,9 +284,12 @@ class AgentController:
             raise ValueError(f"agent {self.cfg.i}: observe called for step {k}, expected {self.k}")
         c = self.cfg
         xi = self._abs_sum * self.eta
-        for n, (j, w) in enumerate(c.in_links):
-            s = states[j] if isinstance(states, Mapping) else states[n]
-            xi = xi - w * s
+        if type(states) is dict or isinstance(states, Mapping):  # the type check once
+            for j, w in c.in_links:
+                xi = xi - w * states[j]
+        else:
+            for n, (_, w) in enumerate(c.in_links):
+                xi = xi - w * states[n]
         self.eta = c.S @ self.eta - self._muFH @ xi
         self.k += 1
         return self.eta
