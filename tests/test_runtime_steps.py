@@ -10,16 +10,17 @@ The orchestrator's CONTROL beat is checked on an unstarted ZenohTransport.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from bipform.agents.control.design import design
 from bipform.agents.control.laws import agent_configs
-from bipform.agents.peer.keyring import PeerKeyRing, ProcessKey, RunKeyRing, process_secret
+from bipform.agents.peer.keyring import ProcessKey, RunKeyRing, process_secret
 from bipform.agents.peer.keys import RunKeys
 from bipform.agents.peer.wire import Kind, Signer, Verifier, peek_kind
 from bipform.orchestrator.spec import load_scenario
 from bipform.orchestrator.transport import LocalTransport, RunSetup
-from pathlib import Path
 
 zenoh = pytest.importorskip("zenoh")
 
