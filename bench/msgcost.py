@@ -596,7 +596,10 @@ def _netns_rtt(N: int, size: int, rounds: int) -> dict[str, float] | str:
 
 
 def _plant_cost(N: int, steps: int) -> float:
-    """One FMU step as the master runs it (PlantBatch get / set / doStep), microseconds."""
+    """One FMU step as the master runs it (PlantBatch get / set / doStep), microseconds.
+
+    The same phases as bench/run.py's ``local`` row's ``fmu_step_us``, without its run of
+    the master (which needs a transport)."""
     import tempfile
 
     import numpy as np
@@ -605,21 +608,22 @@ def _plant_cost(N: int, steps: int) -> float:
 
     sc, _ = _scenario(N)
     fmu_dir = Path(os.environ.get("BIPFORM_FMU_CACHE", tempfile.gettempdir())) / f"msgcost-N{N}"
-    parts = build_plants(sc, fmu_dir)
-    plants = [parts.leader, *parts.followers]
-    for p in plants:
-        p.setup()
+    fmus = build_plants(sc, fmu_dir)
+    plants = [fmus.leader, *fmus.followers]
+    for plant in plants:
+        plant.setup()
     batch = PlantBatch(plants)
-    u = [np.zeros(getattr(p, "nu", 0)) for p in plants]
-    t0 = time.perf_counter()
+    zero = [np.zeros(getattr(plant, "nu", 0)) for plant in plants]
+    per_step = []
     for k in range(steps):
+        t0 = time.perf_counter()
         batch.get()
-        batch.set_inputs(u)
+        batch.set_inputs(zero)
         batch.do_step(k)
-    dt = time.perf_counter() - t0
-    for p in plants:
-        p.terminate()
-    return dt / (steps * len(plants)) * US
+        per_step.append(time.perf_counter() - t0)
+    for plant in plants:
+        plant.terminate()
+    return statistics.median(per_step) / len(plants) * US
 
 
 @dataclass

@@ -25,6 +25,7 @@ why and exits 0 (skipped) otherwise.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shlex
@@ -175,7 +176,7 @@ def one_run(lab: Any, *, N: int, hosts: int, per_process: int, delay_ms: float, 
     err: list[str] = []
     t_err = threading.Thread(target=lambda: err.extend(drv.stderr), daemon=True)
     t_err.start()
-    children = []
+    children: list[subprocess.Popen] = []
     result = None
     logdir.mkdir(parents=True, exist_ok=True)
     try:
@@ -196,17 +197,16 @@ def one_run(lab: Any, *, N: int, hosts: int, per_process: int, delay_ms: float, 
         if drv.poll() is None:
             drv.kill()
             drv.wait()
-        for c in children:
-            try:
+        for c in children:  # they end when the orchestrator stops the run
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 c.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                c.kill()
-                c.wait()
+            if c.poll() is None:
+                c.kill()  # reaped by the lab (Lab.close)
     t_err.join(5)
     if code != 0 or result is None:
         raise RuntimeError(
             f"run N={N} hosts={hosts} d={delay_ms:g}: orchestrator status {code}: "
-            + " | ".join(x.rstrip() for x in err[-8:])
+            + (err[-1].rstrip() if err else "no output")  # the error line itself
         )
     result["processes"] = len(children)
     return result

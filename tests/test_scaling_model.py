@@ -129,3 +129,12 @@ def test_summarize():
     assert s["steps_per_s"] == 250.0
     with pytest.raises(ValueError):
         netns_scale.summarize([])
+
+
+def test_harness_skips_with_the_reason_without_network_namespaces(monkeypatch, capsys):
+    import netns  # tests/netns.py, as the harness imports it
+
+    monkeypatch.setattr(netns, "netns_unavailable", lambda: "needs root (ip netns, veth, bridge)")
+    assert netns_scale.main(["--sizes", "24", "--hosts", "2", "--delays", "0"]) == 0
+    out = capsys.readouterr().out
+    assert out.strip() == "netns_scale: skipped: needs root (ip netns, veth, bridge)"
