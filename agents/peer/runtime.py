@@ -34,6 +34,9 @@ Step k (per hosted agent, a state machine fed by the queue or, in direct mode, t
     -> once ETA(k) of every in-neighbour is in -> ``ctl.observe(k, states)`` -> put ETA(k+1).
     Early messages are buffered: MEAS up to k+1, ETA up to k+2 (the most a neighbour can be
     ahead in the lock-step); anything else is rejected by the verifier.
+    U first: with several hosted agents (and no link timer, no ``stop=K``), observe(k) and
+    ETA(k+1) of every hosted agent wait until the process's last U(k) is out, so no U(k)
+    waits behind another agent's observe (README "Performance", the critical path).
     Link policies (``AgentConfig.link_policy``, specs/protocol.md 10.1): an in-link j with a
     timeout starts its timer when U(k) is put; when eta_j(k) is not in by then, "abort" puts
     an ERROR naming the link j -> i, its key and k, "hold-last" observes with the last eta_j
@@ -114,7 +117,8 @@ class PeerProcess:
     alive_timeout : seconds without a signed message from the orchestrator (its CONTROL
         beats every ``beat_period``, MEAS) after which it counts as gone, whatever the
         liveliness token says (a token proves nothing: anyone can declare one).
-    beat_period : seconds between this process's signed BEAT messages once the run started.
+    beat_period : seconds between this process's signed BEAT messages once the run started
+        (one per hosted agent that put no U since the previous beat).
     step_path : ``"direct"`` (default: MEAS / ETA handled in the Zenoh callback once the run
         has started) or ``"worker"`` (every message through the queue and the worker
         thread); see "Direct mode" in the module docstring.

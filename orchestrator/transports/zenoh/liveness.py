@@ -4,6 +4,7 @@ Anyone on the network can declare ``alive/orchestrator`` or ``alive/agent/<i>``,
 counts as present only while it sends signed messages:
 
 - :class:`Beats`: the orchestrator's side: a signed CONTROL beat every :data:`BEAT_PERIOD`
+  (the transport skips one after a round of MEAS, which are signed too)
   from the moment agents can join until close (agents and plant hosts that hear no signed
   message for their alive timeout stop, whatever the token says; the orchestrator may be
   busy elsewhere meanwhile, e.g. waiting for a plant host).
