@@ -5,7 +5,9 @@ Rows (same scenarios, same steps):
 1. ``refsim``   the vectorised numpy reference simulation (the arithmetic floor);
 2. ``local``    the lock-step master with real FMUs and in-process controllers, no log;
 3. ``libcosim`` libcosimpy (Open Simulation Platform) stepping the same FMUs with the same
-                fixed step, no controllers: compare its per-FMU-step cost with row 2's FMU part;
+                fixed step, no controllers: compare its per-FMU-step cost with row 2's FMU part
+                (both timed by ``_chunk_timing``: pinned to one CPU, the fastest of many short
+                chunks; this row's steps/s is its fastest chunk's);
 4. ``bare``     a bare Zenoh lock-step loop with the same graph and message sizes (no FMUs,
                 no log, no MAC): the transport floor;
    ``bare_signed`` the same loop with every step message signed and checked by the runtime's
