@@ -99,11 +99,11 @@ class Joiner:
     def watch(self) -> list[Any]:
         """Subscribe to the control key and the orchestrator's token; the declared objects
         (the caller keeps them declared)."""
-        from .session import queue_callback, token_callback
+        from .session import stamped_callback, token_callback
 
         s, keys, q = self.session, self.keys, self.q
         return [
-            s.declare_subscriber(keys.control, queue_callback(q, EV_CTL, 0)),
+            s.declare_subscriber(keys.control, stamped_callback(q, EV_CTL)),
             s.liveliness().declare_subscriber(
                 keys.alive_orchestrator, token_callback(q, EV_ALIVE), history=True
             ),

@@ -479,7 +479,9 @@ class PeerProcess:
             if not self._started:
                 if now >= next_hello:
                     self._hello()
-                    next_hello = now + self.hello_period
+                    # every hosted agent re-publishes eta_i(0): with many hosted agents the
+                    # period grows (1 ms per agent), so the join traffic stays bounded
+                    next_hello = now + max(self.hello_period, len(self._hosted) / 1000)
                 due = next_hello
             else:
                 if now >= next_beat:
@@ -491,7 +493,9 @@ class PeerProcess:
                     if link is not None and link < due:
                         due = link
             silent = self._orch_seen + self.alive_timeout
-            if now >= silent:
+            # silence counts once what is queued is handled (a CONTROL beat may wait in a
+            # backlog: many hosted agents joining), bounded so that a flood cannot hide it
+            if now >= silent and (self._idle() or now >= silent + 4 * self.alive_timeout):
                 return self._orchestrator_silent(now)
             ev = self._get(min(due, silent))
             if ev is None:
@@ -505,6 +509,10 @@ class PeerProcess:
                     self._go_direct()
             if status is not None:
                 return status
+
+    def _idle(self) -> bool:
+        """Nothing queued for the worker (no backlog hides a message of the orchestrator)."""
+        return not self._main_events and not self._pending and self._q.empty()
 
     def _beat(self) -> None:
         """Signed liveness (specs/protocol.md 12.1): one BEAT per hosted agent that put no U
@@ -544,7 +552,7 @@ class PeerProcess:
         if tag == _EV_ETA or tag == _EV_MEAS:
             self._on_data(tag, val, data)
         elif tag == _EV_CTL:
-            return self._on_control(data)
+            return self._on_control(data, val)
         elif tag == _EV_ALIVE:
             if val == 0:
                 self.exit_reason = (
@@ -564,11 +572,11 @@ class PeerProcess:
         ks = sorted({h.ctl.k for h in self._hosted})
         return ",".join(str(k) for k in ks)
 
-    def _on_control(self, data: bytes) -> int | None:
+    def _on_control(self, data: bytes, arrived: float) -> int | None:
         msg = self._proc_verifier.verify(data, kinds=Kind.CONTROL, sender=0, subject=0)
         if msg is None or msg.obj is None:
             return None
-        self._orch_seen = time.monotonic()
+        self._orch_seen = max(self._orch_seen, arrived)  # when it came, not when handled
         cmd = msg.obj.get("cmd")
         if cmd == "probe":
             self._probed = True

@@ -13,6 +13,7 @@ import json
 import os
 import queue
 import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -166,6 +167,18 @@ def queue_callback(q: queue.SimpleQueue, tag: int, slot: int) -> zenoh.handlers.
 
     def on_sample(sample: zenoh.Sample) -> None:
         put((tag, slot, sample.payload.to_bytes()))
+
+    return zenoh.handlers.Callback(on_sample, indirect=False)
+
+
+def stamped_callback(q: queue.SimpleQueue, tag: int) -> zenoh.handlers.Callback:
+    """Like :func:`queue_callback`, with the arrival time (``time.monotonic()``) in the slot:
+    ``(tag, arrived, payload bytes)``, so a message that waits in a backlog still counts from
+    when it came (the agents' silence rule, specs/protocol.md 12.1)."""
+    put, clock = q.put, time.monotonic
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        put((tag, clock(), sample.payload.to_bytes()))
 
     return zenoh.handlers.Callback(on_sample, indirect=False)
 
