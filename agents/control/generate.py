@@ -12,7 +12,8 @@ import math
 
 import numpy as np
 
-from .design import Design, DesignError, design
+from .design import SCHUR_MARGIN, Design, DesignError, design, filter_gain, spectral_radius
+from .graph import analyse
 from .model import (
     DesignSettings,
     Follower,
@@ -93,6 +94,23 @@ def steps_to_converge(
         f"slowest mode {rho:.4g}; the reference simulation's max_i |e_i| < {below:g} from step "
         f"{k_star}, plus 20 %"
     )
+
+
+def _observer_passes(S: np.ndarray, H: np.ndarray, R: float, phis: np.ndarray) -> bool:
+    """Whether the observer gain F of the DARE (19) with weights Q = I, R = R I makes every
+    ``S_r - phi F H`` Schur over the graph's ``phis`` (the design's check (37), same numbers).
+
+    Parameters
+    ----------
+    S : (h, h) leader dynamics S_r; H : (q, h) the observer's output matrix.
+    R : the scalar observer weight; phis : (N,) eigenvalues of ``mu Lbar``.
+    """
+    try:
+        F = filter_gain(S, H, np.eye(S.shape[0]), R * np.eye(H.shape[0]))
+    except (np.linalg.LinAlgError, ValueError):
+        return False  # the design's DesignError: try the next weight, as before
+    FH = F @ H
+    return max(spectral_radius(S - phi * FH) for phi in phis) < SCHUR_MARGIN
 
 
 def generate_scenario(
@@ -192,7 +210,15 @@ def generate_scenario(
         Link(s, t, float(w))
         for (s, t), w in sorted(links.items(), key=lambda kv: (kv[0][1], kv[0][0]))
     )
+    # the observer weight R only changes F and the observer check (37): the phis are the
+    # graph's, so (37) is checked here for each R first and the full design (every agent's
+    # gains, its cost linear in N) runs only for an R that passes it -- the same R the design
+    # of every candidate would pick, at one design's cost instead of one per candidate
+    graph = analyse(N, link_t)
+    phis = np.linalg.eigvals(graph.mu[:, None] * graph.Lbar)
     for R in (1.0, 10.0, 100.0, 1e3, 1e4, 1e5):
+        if not _observer_passes(S, H, R, phis):
+            continue
         sc = Scenario(
             name=f"generated_N{N}_seed{seed}",
             description=f"generated: N={N}, seed={seed}, {len(link_t)} links, leader {leader}",
