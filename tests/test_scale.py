@@ -123,3 +123,16 @@ def test_many_agents_in_one_process_join_and_step_identically():
     assert stats["rejected"] == {}
     assert len(stats["agents"]) == N
     assert all(p.poll() == 0 for p in tr.processes)
+
+
+def test_join_probes_ask_for_a_bounded_ready_rate():
+    """Every READY agent answers every probe: the probe period grows with them, so the join's
+    READY traffic stays near 2,000 a second at any N (50 ms while few agents answer)."""
+    from bipform.orchestrator.transports.zenoh.join import probe_period
+
+    assert probe_period(0) == probe_period(100) == 0.05
+    for n in (24, 101, 384, 768, 1536, 4000, 100000):
+        period = probe_period(n)
+        assert 0.05 <= period <= 1.0
+        assert n / period <= max(2000.0, 100 / 0.05) or period == 1.0, n
+    assert probe_period(1536) > probe_period(384) > probe_period(100)

@@ -8,8 +8,9 @@ it as the orchestrator's, and counts as forged; another protocol version is refu
 both versions, and counted), keeps
 who asked (``joined``: host, pid), who is READY and whose liveliness token is seen, and says
 in words where a missing agent got stuck. :meth:`JoinDesk.wait` is the join loop: until every
-agent is READY and alive (bounded by the join timeout), put a CONTROL probe every 50 ms and
-poll the spawned children; the transport handles every event that comes in meanwhile.
+agent is READY and alive (bounded by the join timeout), put a CONTROL probe every 50 ms (up
+to 1 s once more than 100 agents answer each probe: :func:`probe_period`) and poll the
+spawned children; the transport handles every event that comes in meanwhile.
 """
 
 from __future__ import annotations
@@ -28,10 +29,22 @@ from ....agents.peer.sealing import seal_keys
 from ....agents.peer.wire import VERSION, Kind, Signer, Verifier, check_version, peek_json_field
 from ....errors import ProtocolError, TransportTimeout
 
-__all__ = ["JoinDesk", "claimed_process"]
+__all__ = ["JoinDesk", "claimed_process", "probe_period"]
 
 _PROBE_PERIOD = 0.05
+_PROBE_MAX = 1.0
+#: READY answers per second the probes may ask for: every READY agent answers every probe
+#: (a signed READY each), so at N agents a fixed 50 ms period costs 20 N READYs a second
+#: while the last agents join; the period grows with the agents that answer instead
+_READY_RATE = 2000.0
 _POLL_PERIOD = 0.25
+
+
+def probe_period(answering: int) -> float:
+    """Seconds between two join probes when ``answering`` agents answer each with a READY:
+    50 ms up to 100 agents, then ``answering / 2000`` s (at most 1 s), so the READY traffic
+    of the join stays about 2,000 messages a second whatever N."""
+    return min(_PROBE_MAX, max(_PROBE_PERIOD, answering / _READY_RATE))
 
 
 def claimed_process(payload: bytes) -> tuple[str | None, str, frozenset[int]]:
@@ -184,20 +197,31 @@ class JoinDesk:
         poll: Callable[[], None],
         handle: Callable[[tuple[int, int, Any]], None],
     ) -> None:
-        """Until every agent is READY and alive: ``probe()`` every 50 ms, ``poll()`` (the
-        children) every 250 ms, ``handle`` every event of ``q``. TransportTimeout (or, when
-        agents were refused, ProtocolError) names the missing agents and where they are."""
+        """Until every agent is READY and alive: ``probe()`` every :func:`probe_period`,
+        ``poll()`` (the children) every 250 ms, ``handle`` every event of ``q``.
+        TransportTimeout (or, when agents were refused, ProtocolError) names the missing
+        agents and where they are."""
         ids = [c.i for c in self.configs]
+        n = len(ids)
         deadline = time.monotonic() + join_timeout
         next_probe = time.monotonic()
         next_poll = next_probe + _POLL_PERIOD
-        while not (self.ready.issuperset(ids) and self.alive.issuperset(ids)):
+
+        def done() -> bool:  # the sizes first: the set test is O(N), events come O(N) times
+            return (
+                len(self.ready) >= n
+                and len(self.alive) >= n
+                and self.ready.issuperset(ids)
+                and self.alive.issuperset(ids)
+            )
+
+        while not done():
             now = time.monotonic()
             if now >= deadline:
                 self._timed_out(ids, join_timeout)
             if now >= next_probe:
                 probe()
-                next_probe = now + _PROBE_PERIOD
+                next_probe = now + probe_period(len(self.ready))
             if now >= next_poll:
                 poll()
                 next_poll = now + _POLL_PERIOD
