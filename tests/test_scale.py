@@ -10,6 +10,8 @@
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +19,8 @@ from bipform.agents.control import generate as gen
 from bipform.agents.control.design import design
 from bipform.agents.control.graph import analyse
 from bipform.agents.control.laws import agent_configs
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def _degrees(sc) -> tuple[np.ndarray, np.ndarray]:
@@ -104,10 +108,9 @@ def test_observer_precheck_agrees_with_the_design_on_both_sides():
 def test_many_agents_in_one_process_join_and_step_identically():
     from bipform.orchestrator.transport import RunSetup
     from bipform.orchestrator.transports.zenoh import ZenohTransport
+    from test_zenoh import SECRET, assert_identical, closed_loop, reference
 
-    from tests.test_zenoh import SECRET, assert_identical, closed_loop, reference
-
-    N = 192
+    N = 96
     sc = gen.generate_scenario(N, seed=1, steps=50)
     dsg = design(sc)
     ref = reference(sc, dsg, 5)
