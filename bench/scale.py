@@ -39,6 +39,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+# one BLAS thread (inherited by the agent processes and verify): the design's per-agent
+# DAREs are 4x4..6x6, where OpenBLAS's threads only cost (measured 21 ms against 1.7 ms per
+# DARE on the loaded 2-core machine; the N=96 design and its reference run are bit-identical)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def _vm_hwm_mb(pid: int) -> float | None:
