@@ -3,7 +3,7 @@
 - generated scenarios at large N: the graph's degrees grow like log N (the per-agent message
   count and an agent's law do not grow with N), every scenario passes its certificate, and
   the generator's observer weight is the smallest candidate whose full design passes;
-- many agents packed in one agent process join (one signed CONFIG query each) and step
+- many agents packed in agent processes join (one signed CONFIG query each) and step
   bit-identically to the in-memory reference.
 """
 
@@ -105,19 +105,21 @@ def test_observer_precheck_agrees_with_the_design_on_both_sides():
 
 @pytest.mark.zenoh
 @pytest.mark.slow
-def test_many_agents_in_one_process_join_and_step_identically():
+def test_many_packed_agents_join_and_step_identically():
+    """128 agents in 2 processes: more than 100 READY agents, so the join probes back off
+    (probe_period > 50 ms) and every agent still joins and steps bit-identically."""
     from bipform.orchestrator.transport import RunSetup
     from bipform.orchestrator.transports.zenoh import ZenohTransport
     from test_zenoh import SECRET, assert_identical, closed_loop, reference
 
-    N = 96
+    N = 128
     sc = gen.generate_scenario(N, seed=1, steps=50)
     dsg = design(sc)
     ref = reference(sc, dsg, 5)
-    tr = ZenohTransport(agents_per_process=N, join_timeout=300)
+    tr = ZenohTransport(agents_per_process=N // 2, join_timeout=300)
     try:
         tr.start(RunSetup("many-1", agent_configs(sc, dsg), secret=SECRET, timeout=60))
-        assert len(tr.processes) == 1
+        assert len(tr.processes) == 2
         got = closed_loop(sc, dsg, tr, 5)
         stats = tr.stats()
     finally:
