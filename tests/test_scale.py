@@ -64,8 +64,8 @@ def test_observer_weight_is_the_first_whose_design_passes(monkeypatch):
         return ok
 
     monkeypatch.setattr(gen, "_observer_passes", spy)
-    # a fast observer is refused for a spread of phis: force the first candidates to fail
-    # by asking for an impossible observer first (R -> F with rho(S - phi F H) >= 1)
+    # (at the sizes tried, N <= 200, R = 1 passes, so no candidate is refused here; the
+    # refusal side is pinned by the next test)
     sc = gen.generate_scenario(40, seed=2, steps=50)
     R_kept = float(np.asarray(sc.design.observer.R))
     assert calls and calls[-1] == (R_kept, True)
@@ -84,7 +84,7 @@ def test_observer_weight_is_the_first_whose_design_passes(monkeypatch):
 
 def test_observer_precheck_agrees_with_the_design_on_both_sides():
     """_observer_passes(R) is exactly the design's check (37): a weight it refuses makes the
-    design fail, one it accepts makes (37) pass (here on a graph where R = 1 fails)."""
+    design's check (37) fail, one it accepts makes (37) pass, for weights far apart."""
     import dataclasses
 
     from bipform.agents.control.model import frozen_array
@@ -93,10 +93,8 @@ def test_observer_precheck_agrees_with_the_design_on_both_sides():
     g = analyse(sc.N, sc.links)
     phis = np.linalg.eigvals(g.mu[:, None] * g.Lbar)
     S, H = np.asarray(sc.leader.S), np.asarray(sc.design.observer.H)
-    seen = set()
     for R in (1e-3, 1.0, 1e5):
         ok = gen._observer_passes(S, H, R, phis)
-        seen.add(ok)
         obs = dataclasses.replace(sc.design.observer, R=frozen_array(R))
         d = design(dataclasses.replace(sc, design=dataclasses.replace(sc.design, observer=obs)))
         (check,) = [c for c in d.checks if c.name.startswith("rho(S_r - phi F H)")]
