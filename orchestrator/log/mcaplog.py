@@ -307,7 +307,11 @@ def _spec_text(sc: Scenario) -> str:
 
 
 def _utc_now() -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    """Now in UTC; ``SOURCE_DATE_EPOCH`` (seconds, the reproducible-builds convention) pins
+    it, so two writers of one run write the same bytes."""
+    pinned = os.environ.get("SOURCE_DATE_EPOCH")
+    when = time.gmtime(int(pinned)) if pinned and pinned.isdigit() else time.gmtime()
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", when)
 
 
 def _str(v: Any) -> str:
@@ -870,6 +874,21 @@ class McapLogger:
     def close(self) -> None:
         """Finish with status "error" if the run never called :meth:`finish`."""
         self.__exit__(None, None, None)
+
+    def abandon(self) -> None:
+        """Write the complete steps held in memory and close the file unfinished (no result
+        record, no summary): a truncated log, left at :attr:`writing_path`, as after a kill.
+        For a writer whose run went away without :meth:`finish` (the log process)."""
+        if self._finished or self._writer is None or self._failed is not None:
+            self._close_file()
+            return
+        self._finished = True
+        try:
+            self._stop_thread()
+            self._flush()
+            self._stop_thread()
+        finally:
+            self._close_file()
 
     # -- internals ------------------------------------------------------------------------
     def _flush(self) -> None:
