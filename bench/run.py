@@ -12,7 +12,10 @@ Rows (same scenarios, same steps):
                 encoders and checkers (still no law, FMUs or log): the floor of an
                 authenticated lock-step;
 5. ``full``     ``bipform run`` over Zenoh with FMUs and MCAP logging (the Foxglove view
-                channels included: scene, error norms, events, status; log not sealed);
+                channels included: scene, error norms, events, status; log not sealed),
+                the log written by its own process as ``bipform run`` does (logproc.py);
+   ``full_inproc`` the same with the logger in the orchestrator's process (McapLogger,
+                threaded: the payloads built on the lock-step's thread, as before issue 23);
    ``full_sealed`` the same with the sealed log ``bipform run`` writes (seal.py);
    ``full_nolog`` the same without a log;
    ``full_noview`` the same, the log without the view channels (``views=False``);
@@ -20,7 +23,10 @@ Rows (same scenarios, same steps):
                 WebSocket client subscribed to every channel (tests/node/live_client.mjs,
                 when node and tests/node/node_modules are there; else no client);
 6. ``log``      the MCAP logger alone writing the reference simulation's steps (no run):
-   ``log_sealed`` the same sealed; their difference is the sealing cost per step.
+   ``log_sealed`` the same sealed; their difference is the sealing cost per step;
+   ``log_proc``   the same through the log process: its rate is the process's throughput,
+                ``caller_us_per_step`` the CPU time a step costs the caller's thread (what the
+                lock-step pays).
 
 Each (row, scenario) runs in a fresh subprocess (so peak RSS is its own), ``--repeat`` times,
 the repetitions interleaved across the rows; the table gives medians.
@@ -51,9 +57,11 @@ ROWS = (
     "full_sealed",
     "full_nolog",
     "full_noview",
+    "full_inproc",
     "full_live",
     "log",
     "log_sealed",
+    "log_proc",
 )
 
 
@@ -78,6 +86,9 @@ def _agents_per_process(N: int) -> int:
     return 1 if N <= 6 else max(1, N // 2)
 
 
+FULL_ROWS = ("local", "full", "full_sealed", "full_nolog", "full_noview", "full_inproc", "full_live")
+
+
 def measure(row: str, scen: str, steps: int) -> dict:
     """Run one row once in this process; returns figures."""
     import numpy as np
@@ -94,9 +105,9 @@ def measure(row: str, scen: str, steps: int) -> dict:
         t0 = time.perf_counter()
         simulate(sc, d, steps)
         dt = time.perf_counter() - t0
-    elif row in ("log", "log_sealed"):
-        dt = _log_row(sc, d, steps, sealed=row == "log_sealed", out=out)
-    elif row in ("local", "full", "full_sealed", "full_nolog", "full_noview", "full_live"):
+    elif row in ("log", "log_sealed", "log_proc"):
+        dt = _log_row(sc, d, steps, sealed=row == "log_sealed", out=out, proc=row == "log_proc")
+    elif row in FULL_ROWS:
         from bipform.orchestrator.master import build_plants, run
 
         fmu_dir = Path(tempfile.gettempdir()) / "bipform-bench-fmus" / scen
@@ -107,13 +118,15 @@ def measure(row: str, scen: str, steps: int) -> dict:
             from bipform.orchestrator.transports.zenoh import ZenohTransport
 
             transport = ZenohTransport(agents_per_process=_agents_per_process(N))
-            if row in ("full", "full_sealed", "full_noview", "full_live"):
+            if row != "full_nolog":
+                from bipform.orchestrator.log.logproc import ProcessLogger
                 from bipform.orchestrator.log.mcaplog import McapLogger
 
                 log = Path(tempfile.mkdtemp()) / "bench.mcap"
                 seal = os.urandom(32) if row == "full_sealed" else None
                 views = row != "full_noview"
-                observers.append(McapLogger(str(log), threaded=True, seal_secret=seal, views=views))
+                make = McapLogger if row == "full_inproc" else ProcessLogger
+                observers.append(make(str(log), threaded=True, seal_secret=seal, views=views))
             if row == "full_live":
                 live, client = _live_with_client()
                 observers.append(live)
@@ -180,11 +193,13 @@ def measure(row: str, scen: str, steps: int) -> dict:
     return out
 
 
-def _log_row(sc, d, steps: int, *, sealed: bool, out: dict) -> float:
+def _log_row(sc, d, steps: int, *, sealed: bool, out: dict, proc: bool = False) -> float:
     """Seconds the logger (threaded, as ``bipform run`` uses it) takes for ``steps`` steps of
     the reference simulation, first step to finish. Sealed: ``out["seal_us_per_step"]`` is
     the CPU time spent in the sealer itself (HMAC over the records, the seal messages), a
-    figure the machine's load does not blur as much as the difference of two rows."""
+    figure the machine's load does not blur as much as the difference of two rows.
+    ``proc``: through the log process (logproc.py); ``out["caller_us_per_step"]`` is the
+    CPU time of the caller's thread per step (the hand-over), not the waits on the pipe."""
     from bipform.agents.control.refsim import simulate
     from bipform.orchestrator.log import seal
     from bipform.orchestrator.log.mcaplog import McapLogger
@@ -209,14 +224,23 @@ def _log_row(sc, d, steps: int, *, sealed: bool, out: dict) -> float:
     recs = records_from_trajectory(sc, d, simulate(sc, d, steps))
     info = refsim_run_info(sc, d, steps=steps, run_id="bench-log")
     log = Path(tempfile.mkdtemp()) / "bench.mcap"
-    logger = McapLogger(log, threaded=True, seal_secret=os.urandom(32) if sealed else None)
+    if proc:
+        from bipform.orchestrator.log.logproc import ProcessLogger
+
+        logger = ProcessLogger(log, threaded=True)
+    else:
+        logger = McapLogger(log, threaded=True, seal_secret=os.urandom(32) if sealed else None)
     logger.start(info)
     spent[0] = 0.0
     t0 = time.perf_counter()
+    c0 = time.thread_time()
     for rec in recs:
         logger.step_complete(rec.k, rec)
+    c1 = time.thread_time()
     logger.finish(RunResult("ok", steps))
     dt = time.perf_counter() - t0
+    if proc:
+        out["caller_us_per_step"] = (c1 - c0) / steps * 1e6
     if sealed:
         out["seal_us_per_step"] = spent[0] / steps * 1e6
         out["log_bytes_per_step"] = log.stat().st_size / steps
@@ -322,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
                 k: statistics.median(r[k] for r in ok)
                 for k in ("steps_per_s", "us_per_agent_step", "peak_rss_mb")
             }
-            for extra in ("fmu_step_us", "seal_us_per_step"):
+            for extra in ("fmu_step_us", "seal_us_per_step", "caller_us_per_step"):
                 if extra in ok[0]:
                     med[extra] = statistics.median(r[extra] for r in ok)
             med.update(row=row, scenario=scen, N=ok[0]["N"], steps=ok[0]["steps"], repeats=len(ok))
@@ -394,6 +418,17 @@ def _print_table(table: list[dict]) -> None:
                 f"{1e6 / lgs['steps_per_s']:.1f} us ({us:+.1f} us); in the sealer "
                 f"{lgs['seal_us_per_step']:.1f} us CPU per step"
             )
+        lp = by.get((scen, "log_proc"))
+        if lp and "error" not in lp:
+            parts.append(
+                f"log process {1e6 / lp['steps_per_s']:.1f} us per step, "
+                f"{lp['caller_us_per_step']:.1f} us CPU of the caller's thread"
+            )
+        inproc = by.get((scen, "full_inproc"))
+        if full and inproc and "error" not in full and "error" not in inproc:
+            parts.append(f"full/full_inproc = {full['steps_per_s'] / inproc['steps_per_s']:.2f}")
+        if full and nolog and "error" not in full and "error" not in nolog:
+            parts.append(f"full/full_nolog = {full['steps_per_s'] / nolog['steps_per_s']:.2f}")
         noview, live = by.get((scen, "full_noview")), by.get((scen, "full_live"))
         if full and noview and "error" not in full and "error" not in noview:
             parts.append(

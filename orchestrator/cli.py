@@ -678,7 +678,7 @@ def run_to_log(
     existing ``out`` is refused (:class:`UsageError`) unless ``overwrite``. The returned path
     is where the log went (``<stem>-<run id>.mcap`` if another run took ``out`` meanwhile).
     """
-    from .log.mcaplog import McapLogger
+    from .log.logproc import ProcessLogger
     from .log.seal import write_key_file
     from .master import run
     from .progress import ProgressBar
@@ -697,7 +697,11 @@ def run_to_log(
     secret = os.urandom(32)
     key_path = Path(key_file) if key_file is not None else Path(out).with_suffix(".key")
     write_key_file(key_path, secret)
-    logger = McapLogger(out, threaded=True, atomic=True, overwrite=overwrite, seal_secret=secret)
+    # the log is written in a process of its own: the lock-step's thread only hands each
+    # step's arrays over (logproc.py)
+    logger = ProcessLogger(
+        out, threaded=True, atomic=True, overwrite=overwrite, seal_secret=secret
+    )
     observers: list[Any] = [logger]
     if bar is not None:
         observers.append(bar)
@@ -719,6 +723,7 @@ def run_to_log(
             on_phase=None if bar is None else bar.phase,
         )
     finally:
+        logger.close()  # a run that never started its observers: the log process ends
         if bar is not None:
             bar.close()
     out = str(logger.final_path)
