@@ -87,6 +87,8 @@ def _agents_per_process(N: int) -> int:
 
 
 FULL_ROWS = ("local", "full", "full_sealed", "full_nolog", "full_noview", "full_inproc", "full_live")
+# rows for experiments, not in the default table: the log process at the caller's priority
+EXTRA_ROWS = ("full_nice0",)
 
 
 def measure(row: str, scen: str, steps: int) -> dict:
@@ -107,7 +109,7 @@ def measure(row: str, scen: str, steps: int) -> dict:
         dt = time.perf_counter() - t0
     elif row in ("log", "log_sealed", "log_proc"):
         dt = _log_row(sc, d, steps, sealed=row == "log_sealed", out=out, proc=row == "log_proc")
-    elif row in FULL_ROWS:
+    elif row in FULL_ROWS + EXTRA_ROWS:
         from bipform.orchestrator.master import build_plants, run
 
         fmu_dir = Path(tempfile.gettempdir()) / "bipform-bench-fmus" / scen
@@ -125,8 +127,13 @@ def measure(row: str, scen: str, steps: int) -> dict:
                 log = Path(tempfile.mkdtemp()) / "bench.mcap"
                 seal = os.urandom(32) if row == "full_sealed" else None
                 views = row != "full_noview"
-                make = McapLogger if row == "full_inproc" else ProcessLogger
-                observers.append(make(str(log), threaded=True, seal_secret=seal, views=views))
+                opts: dict = dict(threaded=True, seal_secret=seal, views=views)
+                if row == "full_inproc":
+                    observers.append(McapLogger(str(log), **opts))
+                else:
+                    if row == "full_nice0":
+                        opts["nice"] = 0
+                    observers.append(ProcessLogger(str(log), **opts))
             if row == "full_live":
                 live, client = _live_with_client()
                 observers.append(live)

@@ -50,6 +50,10 @@ from .mcaplog import LogError, McapLogger, _plain
 __all__ = ["ProcessLogger", "child_main"]
 
 _HEADER = struct.Struct("<4sIq")
+#: the log process's niceness increment: the lock-step's processes (orchestrator, agents)
+#: take a core first; the log catches up while they wait on each other (the pipe holds the
+#: steps meanwhile, and blocks the caller only when it is full)
+NICE = 10
 _PIPE_SIZE = 1 << 20
 _F_SETPIPE_SZ = 1031  # fcntl.F_SETPIPE_SZ (Linux; Python 3.10+ names it)
 
@@ -105,13 +109,14 @@ class ProcessLogger:
     """:class:`~bipform.orchestrator.log.mcaplog.McapLogger` in a child process.
 
     Same parameters (``path`` and McapLogger's keyword options, passed on unchanged), same
-    observer protocol, same :class:`LogError` texts; ``final_path``, ``steps_logged``,
+    observer protocol, same :class:`LogError` texts; ``nice`` is the log process's niceness
+    increment (:data:`NICE`; 0: the caller's priority); ``final_path``, ``steps_logged``,
     ``bytes_written`` and ``writing_path`` are known after ``finish`` (``writing_path``
     after ``start``). The child process starts here (its Python start-up overlaps the FMU
     build and the join); :meth:`close` ends it if the logger is never finished.
     """
 
-    def __init__(self, path: str | os.PathLike[str], **options: Any) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, nice: int = NICE, **options: Any) -> None:
         self.path = Path(path)
         self.final_path = self.path
         self.writing_path = self.path
@@ -132,7 +137,7 @@ class ProcessLogger:
         _enlarge(self._to_child)
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", __name__, str(to_child_r), str(from_child_w)],
+                [sys.executable, "-m", __name__, str(to_child_r), str(from_child_w), str(nice)],
                 pass_fds=(to_child_r, from_child_w),
                 stdin=subprocess.DEVNULL,
                 close_fds=True,
@@ -410,9 +415,11 @@ class _Child:
 
 
 def child_main(argv: Sequence[str]) -> int:
-    """``python -m bipform.orchestrator.log.logproc <read fd> <reply fd>``."""
+    """``python -m bipform.orchestrator.log.logproc <read fd> <reply fd> [nice]``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent finishes the log
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if len(argv) > 2 and int(argv[2]) > 0:
+        os.nice(int(argv[2]))
     source = os.fdopen(int(argv[0]), "rb", buffering=_PIPE_SIZE)
     child = _Child(os.fdopen(int(argv[1]), "wb", buffering=0))  # type: ignore[arg-type]
     while True:
