@@ -86,7 +86,15 @@ def _agents_per_process(N: int) -> int:
     return 1 if N <= 6 else max(1, N // 2)
 
 
-FULL_ROWS = ("local", "full", "full_sealed", "full_nolog", "full_noview", "full_inproc", "full_live")
+FULL_ROWS = (
+    "local",
+    "full",
+    "full_sealed",
+    "full_nolog",
+    "full_noview",
+    "full_inproc",
+    "full_live",
+)
 # rows for experiments, not in the default table: the log process at the caller's priority
 EXTRA_ROWS = ("full_nice0",)
 

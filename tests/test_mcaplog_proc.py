@@ -44,9 +44,7 @@ def _records(sc, steps=STEPS):
 
 @pytest.mark.parametrize("views", [True, False])
 @pytest.mark.parametrize("which", ["paper", "paper_output"])
-def test_the_log_process_writes_the_bytes_of_the_in_process_logger(
-    tmp_path, request, which, views
-):
+def test_the_log_process_writes_the_bytes_of_the_in_process_logger(tmp_path, request, which, views):
     sc = request.getfixturevalue(which)
     recs = _records(sc)
     secret = b"s" * 32

@@ -137,7 +137,7 @@ class ProcessLogger:
         _enlarge(self._to_child)
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", __name__, str(to_child_r), str(from_child_w), str(nice)],
+                [sys.executable, "-m", __name__, str(to_child_r), str(from_child_w)],
                 pass_fds=(to_child_r, from_child_w),
                 stdin=subprocess.DEVNULL,
                 close_fds=True,
@@ -146,6 +146,13 @@ class ProcessLogger:
         finally:
             os.close(to_child_r)
             os.close(from_child_w)
+        if nice > 0:
+            try:
+                os.setpriority(
+                    os.PRIO_PROCESS, self._proc.pid, os.getpriority(os.PRIO_PROCESS, 0) + nice
+                )
+            except OSError:  # not permitted here: the caller's priority
+                pass
         self._replies = os.fdopen(self._from_child, "rb", buffering=0)
         self._send(_frame(b"INIT", pickle.dumps((str(path), self._options))))
 
@@ -415,11 +422,9 @@ class _Child:
 
 
 def child_main(argv: Sequence[str]) -> int:
-    """``python -m bipform.orchestrator.log.logproc <read fd> <reply fd> [nice]``."""
+    """``python -m bipform.orchestrator.log.logproc <read fd> <reply fd>``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent finishes the log
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    if len(argv) > 2 and int(argv[2]) > 0:
-        os.nice(int(argv[2]))
     source = os.fdopen(int(argv[0]), "rb", buffering=_PIPE_SIZE)
     child = _Child(os.fdopen(int(argv[1]), "wb", buffering=0))  # type: ignore[arg-type]
     while True:
