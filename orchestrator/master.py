@@ -400,12 +400,30 @@ def _run(
     # (Ctrl-C, SIGTERM) that lands inside it, so no completed step is lost or logged twice
     given = [0]
 
+    # e_i = y_i - d_i y_r - delta_i for every agent in three array operations (the same
+    # floats as per agent: the same operations in the same order); a step whose outputs are
+    # not N float64 vectors of size p is computed per agent
+    p = Cr.shape[0]
+    d_col = np.asarray(d, dtype=float).reshape(-1, 1)
+    delta_rows = np.array([np.asarray(de, dtype=float).reshape(-1) for de in deltas])
+    y_rows = np.empty((len(deltas), p))
+
+    def errors(ys: list, yr: np.ndarray) -> list[np.ndarray]:
+        if delta_rows.shape == y_rows.shape:
+            try:
+                np.concatenate(ys, out=y_rows.reshape(-1), casting="no")
+            except (ValueError, TypeError):
+                pass
+            else:
+                return list(y_rows - d_col * yr - delta_rows)  # rows: views of a new array
+        return [y - di * yr - de for y, di, de in zip(ys, d, deltas)]
+
     def complete() -> None:
         nonlocal last_e
         while pending:
             k, r, pre, ys, replies = pending[0]
             yr = Cr @ r
-            e = [y - di * yr - de for y, di, de in zip(ys, d, deltas)]
+            e = errors(ys, yr)
             rec = StepRecord(
                 k=k,
                 r=r,

@@ -93,6 +93,13 @@ def test_generated_24_agents_with_cycles_and_feedthrough(law, tmp_path):
     res = run(sc, steps=150, observers=[rec], fmu_dir=tmp_path, transport=LocalTransport())
     assert res.status == "ok", res.error
     assert_matches_reference(sc, law, rec.records, 150)
+    # the master's e_i(k) (computed for all agents at once) is the per-agent formula's floats,
+    # bit for bit, and every step's e is its own (kept records do not change)
+    d = design(sc, law).graph.d
+    for r in rec.records:
+        yr = sc.leader.C @ r.r
+        for i, f in enumerate(sc.followers):
+            assert np.array_equal(r.e[i], r.y[i] - d[i] * yr - f.delta), (r.k, i)
     # the feedthrough agents' logged y(k) includes D u(k): y = C x + D u exactly
     for i, f in enumerate(sc.followers):
         if np.any(f.D != 0):
