@@ -158,6 +158,14 @@ def _parser() -> argparse.ArgumentParser:
         "--overwrite", action="store_true", help="replace the log if the file exists already"
     )
     r.add_argument(
+        "--scene-every",
+        type=positive_int,
+        default=1,
+        metavar="N",
+        help="write the Foxglove scene (/formation/scene) every N-th step and at the last "
+        "step (default 1: every step); the signals, errors, events and status stay per step",
+    )
+    r.add_argument(
         "--key-file",
         help="where the run's key file goes (the run secret, hex, mode 0600; default: the log's "
         "path with .key): bipform verify --key FILE checks the log's seals with it",
@@ -669,6 +677,7 @@ def run_to_log(
     key_file=None,
     extra_observers=(),
     overwrite=False,
+    scene_every=1,
 ):
     """Load, run with the sealing MCAP logger (and a progress bar), return (result, log path).
 
@@ -700,7 +709,12 @@ def run_to_log(
     # the log is written in a process of its own: the lock-step's thread only hands each
     # step's arrays over (logproc.py)
     logger = ProcessLogger(
-        out, threaded=True, atomic=True, overwrite=overwrite, seal_secret=secret
+        out,
+        threaded=True,
+        atomic=True,
+        overwrite=overwrite,
+        seal_secret=secret,
+        scene_every=scene_every,
     )
     observers: list[Any] = [logger]
     if bar is not None:
@@ -792,6 +806,7 @@ def _run(args: argparse.Namespace) -> int:
             key_file=args.key_file,
             extra_observers=[live] if live is not None else [],
             overwrite=args.overwrite,
+            scene_every=args.scene_every,
         )
     print(_summary(res, out), flush=True)
     if res.error:

@@ -26,7 +26,7 @@ from bipform.orchestrator.log.foxglove import (
     FormationScene,
     SceneGeometry,
 )
-from bipform.orchestrator.log.mcaplog import read_log
+from bipform.orchestrator.log.mcaplog import LogError, McapLogger, read_log
 from bipform.orchestrator.log.testing import (
     records_from_trajectory,
     refsim_run_info,
@@ -173,6 +173,33 @@ def test_non_finite_outputs_skip_the_scene_and_say_so(tmp_path, paper):
         for e in events
     )
     assert math.isnan(log.agent(1, "y")[3, 0])  # the record itself is untouched
+
+
+@pytest.mark.parametrize("steps, fail_at", [(STEPS, None), (STEPS, 23)])
+def test_scene_every_n_steps_keeps_the_last_and_every_other_view_per_step(
+    tmp_path, paper, steps, fail_at
+):
+    """scene_every=4: scenes at k = 0, 4, 8, ... and at the last logged step (the run's last,
+    or the last complete step of a run that failed); each is the every-step log's scene of
+    that step, byte for byte (the trails follow every step); the error norms stay per step."""
+    full = write_refsim_log(tmp_path / "every.mcap", paper, steps=steps, fail_at=fail_at)
+    some = write_refsim_log(
+        tmp_path / "some.mcap", paper, steps=steps, fail_at=fail_at, scene_every=4
+    )
+    last = (fail_at or steps) - 1
+    want = sorted({*range(0, last + 1, 4), last})
+    with open(full, "rb") as fa, open(some, "rb") as fb:
+        a = {m.sequence: m for _, _, m in make_reader(fa).iter_messages(topics=[SCENE_TOPIC])}
+        b = [m for _, _, m in make_reader(fb).iter_messages(topics=[SCENE_TOPIC])]
+    assert [m.sequence for m in b] == want
+    for m in b:
+        assert m.data == a[m.sequence].data and m.log_time == a[m.sequence].log_time
+    log = read_log(some)
+    assert log.views["/formation/scene"] == len(want)
+    assert log.views["/formation/errors"] == last + 1
+    assert log.complete_steps() == last + 1
+    with pytest.raises(LogError, match="scene_every: expected at least 1 step, got 0"):
+        McapLogger(tmp_path / "x.mcap", scene_every=0)
 
 
 def test_scene_options_are_checked(paper):

@@ -599,9 +599,16 @@ class LogView:
     log-time order; the scene's sequence is k, the events' and status' count their messages.
     """
 
-    def __init__(self, writer: Any, info: RunInfo, *, trail: int = DEFAULT_TRAIL) -> None:
+    def __init__(
+        self, writer: Any, info: RunInfo, *, trail: int = DEFAULT_TRAIL, scene_every: int = 1
+    ) -> None:
+        if scene_every < 1:
+            raise ValueError(f"scene_every: expected at least 1 step, got {scene_every}")
         self.writer = w = writer
         self.info = info
+        #: a scene every ``scene_every``-th step (k % scene_every == 0) and the last step's
+        self.scene_every = int(scene_every)
+        self._unwritten: tuple[int, int] | None = None  # the last drawn step without scene
         self.scene = FormationScene(SceneGeometry.of(info.scenario, info.design), trail=trail)
         self.events = RunEvents(info)
         scene_sid = w.register_schema(
@@ -650,16 +657,27 @@ class LogView:
         norms = errors_payload(k, k * self.info.Ts, rec.e, rec.eta, rec.r, self._d)
         ids, payloads = [self._ids[ERRORS_TOPIC]], [norms]
         if drawn:
-            ids.append(self._ids[SCENE_TOPIC])
-            payloads.append(self.scene.payload())
+            if k % self.scene_every == 0 or k == self.info.steps - 1:
+                ids.append(self._ids[SCENE_TOPIC])
+                payloads.append(self.scene.payload())
+                self._unwritten = None
+            else:
+                self._unwritten = (k, t_ns)
         self.writer.add_messages(ids, payloads, t_ns, t_ns, k)
         n += sum(map(len, payloads))
         news = self.events.step(k, max_abs_error(rec.e), drawn=drawn)
         return n + (self._add(t_ns, news) if news else 0)
 
     def finish(self, result: RunResult) -> None:
-        """The run's closing events and status, at the last step's time."""
+        """The last drawn step's scene if it has none yet (a run that ended early), then
+        the run's closing events and status, at the last step's time."""
         if self._starting is not None:
             self._add(0, self._starting)
             self._starting = None
+        if self._unwritten is not None:
+            k, t_ns = self._unwritten
+            self._unwritten = None
+            self.writer.add_messages(
+                [self._ids[SCENE_TOPIC]], [self.scene.payload()], t_ns, t_ns, k
+            )
         self._add(self._last_t_ns, self.events.finished(result))

@@ -357,6 +357,9 @@ class McapLogger:
     views : also write the Foxglove view channels (``/formation/scene``, ``/formation/events``,
         ``/formation/status``; :mod:`~bipform.orchestrator.log.foxglove`).
     scene_trail : steps of each vehicle's trail in the scene.
+    scene_every : write the scene every ``scene_every``-th step (k % scene_every == 0) and
+        at the last step (the run's last, or the last complete one of a run that ended
+        early); 1 (default): every step. The other view channels are written every step.
     atomic : write to ``<path>.<pid>-<random>.partial`` in the same folder and rename it to ``path``
         when the log is finished (also after a failed run), so ``path`` never holds a log
         being written or two runs' bytes. A killed process leaves the ``.partial`` file, which
@@ -382,6 +385,7 @@ class McapLogger:
         seal_secret: bytes | None = None,
         views: bool = True,
         scene_trail: int = DEFAULT_TRAIL,
+        scene_every: int = 1,
         atomic: bool = False,
         overwrite: bool = True,
     ) -> None:
@@ -410,6 +414,9 @@ class McapLogger:
         self._seal_channel = 0
         self.views = views
         self.scene_trail = int(scene_trail)
+        if int(scene_every) < 1:
+            raise LogError(f"scene_every: expected at least 1 step, got {scene_every}")
+        self.scene_every = int(scene_every)
         self._view: LogView | None = None
         self._file: io.BufferedWriter | None = None
         self._writer: McapWriter | None = None
@@ -611,7 +618,7 @@ class McapLogger:
         self._slots_i32 = np.array(self._slots, dtype=np.int32)
         self._sizes_i32 = np.array(self._sizes, dtype=np.int32)
         if self.views:
-            self._view = LogView(w, info, trail=self.scene_trail)
+            self._view = LogView(w, info, trail=self.scene_trail, scene_every=self.scene_every)
         self._flush()
 
     @property
