@@ -95,8 +95,8 @@ FULL_ROWS = (
     "full_inproc",
     "full_live",
 )
-# rows for experiments, not in the default table: the log process at the caller's priority
-EXTRA_ROWS = ("full_nice0",)
+# rows for experiments, not in the default table: the log process at nice +10
+EXTRA_ROWS = ("full_nice10",)
 
 
 def measure(row: str, scen: str, steps: int) -> dict:
@@ -139,8 +139,8 @@ def measure(row: str, scen: str, steps: int) -> dict:
                 if row == "full_inproc":
                     observers.append(McapLogger(str(log), **opts))
                 else:
-                    if row == "full_nice0":
-                        opts["nice"] = 0
+                    if row == "full_nice10":
+                        opts["nice"] = 10
                     observers.append(ProcessLogger(str(log), **opts))
             if row == "full_live":
                 live, client = _live_with_client()

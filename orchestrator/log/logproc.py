@@ -50,10 +50,10 @@ from .mcaplog import LogError, McapLogger, _plain
 __all__ = ["ProcessLogger", "child_main"]
 
 _HEADER = struct.Struct("<4sIq")
-#: the log process's niceness increment: the lock-step's processes (orchestrator, agents)
-#: take a core first; the log catches up while they wait on each other (the pipe holds the
-#: steps meanwhile, and blocks the caller only when it is full)
-NICE = 10
+#: the log process's niceness increment (0: the caller's priority). +10 measured worse on a
+#: loaded machine (interleaved bench rows, N = 24: 101 vs 124 steps/s): a starved log
+#: process fills the pipe, and then the lock-step waits for it anyway
+NICE = 0
 _PIPE_SIZE = 1 << 20
 _F_SETPIPE_SZ = 1031  # fcntl.F_SETPIPE_SZ (Linux; Python 3.10+ names it)
 
