@@ -86,15 +86,8 @@ def _agents_per_process(N: int) -> int:
     return 1 if N <= 6 else max(1, N // 2)
 
 
-FULL_ROWS = (
-    "local",
-    "full",
-    "full_sealed",
-    "full_nolog",
-    "full_noview",
-    "full_inproc",
-    "full_live",
-)
+# the rows run by the lock-step master (in ROWS' order)
+FULL_ROWS = ("local", *(r for r in ROWS if r.startswith("full")))
 # rows for experiments, not in the default table: the log process at nice +10
 EXTRA_ROWS = ("full_nice10",)
 
