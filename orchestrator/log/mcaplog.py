@@ -307,7 +307,11 @@ def _spec_text(sc: Scenario) -> str:
 
 
 def _utc_now() -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    """Now in UTC; ``SOURCE_DATE_EPOCH`` (seconds, the reproducible-builds convention) pins
+    it, so two writers of one run write the same bytes."""
+    pinned = os.environ.get("SOURCE_DATE_EPOCH")
+    when = time.gmtime(int(pinned)) if pinned and pinned.isdigit() else time.gmtime()
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", when)
 
 
 def _str(v: Any) -> str:
@@ -353,6 +357,9 @@ class McapLogger:
     views : also write the Foxglove view channels (``/formation/scene``, ``/formation/events``,
         ``/formation/status``; :mod:`~bipform.orchestrator.log.foxglove`).
     scene_trail : steps of each vehicle's trail in the scene.
+    scene_every : write the scene every ``scene_every``-th step (k % scene_every == 0) and
+        at the last step (the run's last, or the last complete one of a run that ended
+        early); 1 (default): every step. The other view channels are written every step.
     atomic : write to ``<path>.<pid>-<random>.partial`` in the same folder and rename it to ``path``
         when the log is finished (also after a failed run), so ``path`` never holds a log
         being written or two runs' bytes. A killed process leaves the ``.partial`` file, which
@@ -378,6 +385,7 @@ class McapLogger:
         seal_secret: bytes | None = None,
         views: bool = True,
         scene_trail: int = DEFAULT_TRAIL,
+        scene_every: int = 1,
         atomic: bool = False,
         overwrite: bool = True,
     ) -> None:
@@ -406,6 +414,9 @@ class McapLogger:
         self._seal_channel = 0
         self.views = views
         self.scene_trail = int(scene_trail)
+        if int(scene_every) < 1:
+            raise LogError(f"scene_every: expected at least 1 step, got {scene_every}")
+        self.scene_every = int(scene_every)
         self._view: LogView | None = None
         self._file: io.BufferedWriter | None = None
         self._writer: McapWriter | None = None
@@ -607,7 +618,7 @@ class McapLogger:
         self._slots_i32 = np.array(self._slots, dtype=np.int32)
         self._sizes_i32 = np.array(self._sizes, dtype=np.int32)
         if self.views:
-            self._view = LogView(w, info, trail=self.scene_trail)
+            self._view = LogView(w, info, trail=self.scene_trail, scene_every=self.scene_every)
         self._flush()
 
     @property
@@ -870,6 +881,21 @@ class McapLogger:
     def close(self) -> None:
         """Finish with status "error" if the run never called :meth:`finish`."""
         self.__exit__(None, None, None)
+
+    def abandon(self) -> None:
+        """Write the complete steps held in memory and close the file unfinished (no result
+        record, no summary): a truncated log, left at :attr:`writing_path`, as after a kill.
+        For a writer whose run went away without :meth:`finish` (the log process)."""
+        if self._finished or self._writer is None or self._failed is not None:
+            self._close_file()
+            return
+        self._finished = True
+        try:
+            self._stop_thread()
+            self._flush()
+            self._stop_thread()
+        finally:
+            self._close_file()
 
     # -- internals ------------------------------------------------------------------------
     def _flush(self) -> None:
