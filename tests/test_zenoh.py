@@ -293,6 +293,38 @@ def test_external_agents_any_order_before_and_after_the_orchestrator(tmp_path):
     assert "run stopped by the orchestrator" in text
 
 
+@pytest.mark.zenoh
+def test_a_process_of_many_external_agents_gets_a_key_file_the_file_system_takes(tmp_path):
+    """The key file of a process is named after its agents; 100 ids in one process would make
+    a name past the file system's 255 bytes: it is shortened by a hash, the label (every id)
+    inside."""
+    from bipform.agents.control.generate import generate_scenario
+    from bipform.errors import BipformError
+
+    scenario = generate_scenario(100, seed=1)
+    configs = agent_configs(scenario, design(scenario))
+    commands: list[str] = []
+    tr = ZenohTransport(
+        agents="external",
+        agents_per_process=100,
+        key_file=tmp_path / "run.key",
+        on_command=commands.append,
+        agent_command=PEER_MAIN,
+        join_timeout=1,
+    )
+    try:
+        with pytest.raises(BipformError):  # nobody starts the agents: the join times out
+            tr.start(RunSetup("many-ids", configs, secret=SECRET, timeout=10))
+    finally:
+        tr.close()
+    assert len(commands) == 1
+    path = Path(commands[0].rsplit(" ", 1)[-1])
+    assert len(path.name.encode()) <= 255 and path.is_file()
+    key = ProcessKey.from_text(path.read_text())
+    assert key.process == "agents/" + ",".join(map(str, range(1, 101)))
+    assert key.secret == process_secret(SECRET, "many-ids", key.process)
+
+
 # -- forged and replayed messages -------------------------------------------------------------
 @pytest.mark.zenoh
 def test_forged_and_replayed_messages_change_nothing_and_are_counted():

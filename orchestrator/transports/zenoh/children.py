@@ -11,6 +11,7 @@ process's key only, never the run's secret), watches the spawned children and en
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shlex
 import shutil
@@ -33,6 +34,9 @@ from ... import scratch
 from .session import config_args, is_loopback
 
 __all__ = ["Child", "Launcher", "kill_children"]
+
+#: longest key-file name part made of a process's agent ids (then shortened by a hash)
+_KEY_NAME_MAX = 96
 
 
 class Child:
@@ -226,6 +230,10 @@ class Launcher:
 
         def write_key(label: str) -> Path:
             tail = label.replace("/", "-")
+            if len(tail) > _KEY_NAME_MAX:  # many agents in one process: a name the file
+                # system takes (the label itself is inside the file)
+                digest = hashlib.sha256(label.encode()).hexdigest()[:16]
+                tail = f"{tail[: _KEY_NAME_MAX - 17]}-{digest}"
             path = base.with_name(f"{base.stem}.{tail}{base.suffix or '.key'}")
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
             os.fchmod(fd, 0o600)  # an existing file keeps its mode through O_CREAT: set it
