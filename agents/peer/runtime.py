@@ -530,12 +530,20 @@ class PeerProcess:
             h.pub_u.put(self.signer.json(Kind.BEAT, h.i, h.i, self._beat_k, {}))
 
     def _orchestrator_silent(self, now: float) -> int:
+        if self._idle():
+            why = (
+                f"its liveliness token {self.keys.alive_orchestrator} is still present, so "
+                "someone else declares it: a forged token"
+            )
+        else:  # the 5x bound of _loop: this process did not keep up with what it received
+            why = (
+                f"{self._q.qsize()} messages were still queued unread: this process did not "
+                "keep up with its incoming messages (too many agents in it, or a flood)"
+            )
         self.exit_reason = (
             f"orchestrator of run {self.keys.run_id} silent for "
             f"{now - self._orch_seen:.1f} s at step {self._step_text()}: no signed message "
-            f"within {self.alive_timeout:g} s (its liveliness token "
-            f"{self.keys.alive_orchestrator} is still present, so someone else declares it: "
-            "a forged token)"
+            f"within {self.alive_timeout:g} s ({why})"
         )
         self._log(f"error: bipform {self.name}: {self.exit_reason}")
         return EXIT_ERROR
