@@ -60,8 +60,23 @@ asan: $(VENV)/.stamp-test
 	$(PY) -m pytest -q -p no:cacheprovider $(ASAN_TESTS) $(PYTEST_ARGS) || status=$$?; \
 	$(PY) setup.py -q build_ext --inplace --force >/dev/null; exit $$status
 
+# make bench: the table (bench/run.py), the step period under an injected delay (paper, N24),
+# run + verify at growing N (bench/scale.py; BENCH_SCALE=24,1536 BENCH_SCALE_PROCS=8 for the
+# 1,536-agent run, ~1 h here) and, as root, the scaling model checked in network namespaces;
+# every row lands in bench/results.json (bench/merge.py)
+BENCH_ARGS ?=
+BENCH_SCALE ?= 24,384
+BENCH_SCALE_PROCS ?= 4
+BENCH_OUT := build/bench
+
 bench: $(VENV)/.stamp-test
-	$(PY) bench/run.py
+	mkdir -p $(BENCH_OUT)
+	$(PY) bench/run.py $(BENCH_ARGS)
+	$(PY) bench/latency.py --json $(BENCH_OUT)/latency_paper.json
+	$(PY) bench/latency.py --scenario N24 --json $(BENCH_OUT)/latency_N24.json
+	$(PY) bench/scale.py --sizes $(BENCH_SCALE) --processes $(BENCH_SCALE_PROCS) --json $(BENCH_OUT)/scale.json
+	$(PY) bench/netns_scale.py --sizes 24,96 --hosts 2 --delays 0,5 --repeat 2 --json $(BENCH_OUT)/netns.json
+	$(PY) bench/merge.py bench/results.json $(BENCH_OUT)/latency_paper.json $(BENCH_OUT)/latency_N24.json $(BENCH_OUT)/scale.json $(BENCH_OUT)/netns.json
 
 clean:
 	rm -rf $(VENV) runs build .pytest_cache agents/_wirefast*.so orchestrator/_logfast*.so

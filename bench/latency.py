@@ -31,6 +31,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
+from merge import merge  # noqa: E402  (bench/merge.py: rows into results.json)
+
+__all__ = ["merge", "rows_of"]
 
 
 class _Clock:
@@ -210,17 +214,6 @@ def rows_of(runs: dict[float, list[dict]], scen: str) -> list[dict]:
             )
         out.append(row)
     return out
-
-
-def merge(path: Path, rows: list[dict]) -> None:
-    """Put ``rows`` into bench/run.py's results file (same scenario and row name: replaced)."""
-    data = json.loads(path.read_text()) if path.exists() else {"rows": []}
-    names = {(r["scenario"], r["row"]) for r in rows}
-    data["rows"] = [
-        r for r in data.get("rows", []) if (r.get("scenario"), r.get("row")) not in names
-    ]
-    data["rows"] += rows
-    path.write_text(json.dumps(data, indent=2))
 
 
 def main(argv: list[str] | None = None) -> int:
