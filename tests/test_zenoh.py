@@ -299,6 +299,7 @@ def test_a_process_of_many_external_agents_gets_a_key_file_the_file_system_takes
     a name past the file system's 255 bytes: it is shortened by a hash, the label (every id)
     inside."""
     from bipform.agents.control.generate import generate_scenario
+
     from bipform.errors import BipformError
 
     scenario = generate_scenario(100, seed=1)
