@@ -238,3 +238,17 @@ def test_orchestrator_skips_its_control_beat_only_after_meas():
     tr._measured = True
     tr._beat()
     assert sent == ["beat", "beat", "beat"]
+
+
+def test_a_packed_process_names_itself_by_its_first_and_last_agent():
+    """Every log line and error of an agent process carries its name: a process of 100
+    agents is named by its first and last agent and the count, not by 100 ids."""
+
+    def name(ids: list[int]) -> str:
+        process = "agents/" + ",".join(map(str, ids))
+        key = ProcessKey(RUN, process, process_secret(SECRET, RUN, process))
+        return runtime.PeerProcess(RUN, ids, key, config=zenoh.Config(), log=print).name
+
+    assert name([2, 3, 5]) == "agent 2,3,5"
+    assert name(list(range(1, 9))) == "agent 1,2,3,4,5,6,7,8"
+    assert name(list(range(11, 111))) == "agent 11..110 (100 agents)"

@@ -933,3 +933,31 @@ def test_worker_step_path_is_the_same_run():
     assert stats["direct_from"] == {}
     with pytest.raises(ValueError, match="agent_step_path"):
         ZenohTransport(agent_step_path="callback")
+
+
+def test_a_failed_packed_process_is_named_by_its_first_and_last_agent():
+    """The error of an agent process that exited names its agents one by one up to 8; a
+    process of 100 names the first, the last and the count (and still the status and the
+    process's last output)."""
+    from types import SimpleNamespace
+
+    from bipform.orchestrator.transports.zenoh.children import Child, Launcher
+
+    def error_of(ids: tuple[int, ...]) -> str:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", "print('last words'); raise SystemExit(3)"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        proc.wait(timeout=60)
+        child = Child(ids, proc)
+        with pytest.raises(PeerError) as err:
+            Launcher.check(SimpleNamespace(children=[child]), "while joining", lambda i: f"a{i}")
+        return str(err.value)
+
+    small = error_of((4, 5))
+    assert small.startswith("agent process of agent 4 (a4), 5 (a5) (pid ")
+    big = error_of(tuple(range(1, 101)))
+    assert "agent 1 (a1) ... 100 (a100), 100 agents (pid " in big and "a50" not in big
+    for text in (small, big):
+        assert "exited with status 3 while joining: last words" in text

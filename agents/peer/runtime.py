@@ -203,7 +203,10 @@ class PeerProcess:
 
     @property
     def name(self) -> str:
-        return "agent " + ",".join(str(i) for i in self.agent_ids)
+        ids = self.agent_ids
+        if len(ids) > 8:  # a packed process: every log line would carry every id
+            return f"agent {ids[0]}..{ids[-1]} ({len(ids)} agents)"
+        return "agent " + ",".join(str(i) for i in ids)
 
     def request_stop(self, signum: int) -> None:
         """Ask the worker to stop (safe from a signal handler)."""
@@ -257,10 +260,12 @@ class PeerProcess:
         self._keep += joiner.watch()
         joiner.await_orchestrator(deadline)
         self._setup([self._fetch_config(joiner, i, deadline) for i in self.agent_ids])
-        self._log(
-            f"bipform {self.name}: joined run {self.keys.run_id} "
-            f"(in-links {', '.join(self._links_text(h.cfg) for h in self._hosted)})"
-        )
+        if len(self._hosted) <= 8:
+            links = ", ".join(self._links_text(h.cfg) for h in self._hosted)
+        else:  # a packed process: the count, not every agent's links
+            n = sum(len(h.cfg.in_links) for h in self._hosted)
+            links = f"{n} for {len(self._hosted)} agents"
+        self._log(f"bipform {self.name}: joined run {self.keys.run_id} (in-links {links})")
 
     @staticmethod
     def _links_text(cfg: AgentConfig) -> str:

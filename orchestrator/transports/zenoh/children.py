@@ -37,6 +37,8 @@ __all__ = ["Child", "Launcher", "kill_children"]
 
 #: longest key-file name part made of a process's agent ids (then shortened by a hash)
 _KEY_NAME_MAX = 96
+#: agents of a failed process named one by one in the error (more: the first, the last, a count)
+_NAMED_AGENTS = 8
 
 
 class Child:
@@ -304,7 +306,14 @@ class Launcher:
         for c in self.children:
             rc = c.proc.poll()
             if rc is not None:
-                names = ", ".join(f"{i} ({name_of(i)})" for i in c.agents)
+                ids = list(c.agents)
+                if len(ids) <= _NAMED_AGENTS:
+                    names = ", ".join(f"{i} ({name_of(i)})" for i in ids)
+                else:  # a packed process: its first and last agent, and how many
+                    names = (
+                        f"{ids[0]} ({name_of(ids[0])}) ... {ids[-1]} ({name_of(ids[-1])}), "
+                        f"{len(ids)} agents"
+                    )
                 tail = c.tail()
                 raise PeerError(
                     f"agent process of agent {names} (pid {c.proc.pid}) exited with status "
