@@ -248,3 +248,77 @@ def test_an_interrupted_hand_over_is_completed_not_repeated(tmp_path, paper):
     lg.finish(RunResult("ok", 10, stats={"transport": "refsim", "rejected": {}}))
     assert a.bytes_written == lg.bytes_written
     assert (tmp_path / "b.mcap").read_bytes() == (tmp_path / "a.mcap").read_bytes()
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_the_pipe_is_full_lands_between_two_steps(tmp_path):
+    """Backpressure: the log process is stopped, the pipe fills and the hand-over of a step
+    (more than the pipe's atomic 4 KiB at N = 24) blocks part-written; a Ctrl-C then must
+    not cut the frame (a partial count lost to the interrupt would make the retry write
+    bytes twice): it is raised once the step is in the pipe, and the log is the in-process
+    logger's byte for byte."""
+    import threading
+    import time
+
+    from bipform.agents.control.generate import generate_scenario
+
+    sc = generate_scenario(24, seed=1)
+    recs = _records(sc, 400)
+    _write(McapLogger, tmp_path / "a.mcap", sc, recs, steps=400)
+    lg = ProcessLogger(tmp_path / "b.mcap", flush_interval=None, chunk_size=16 * 1024)
+    lg.start(refsim_run_info(sc, design(sc), steps=400, run_id="same-run"))
+    child = lg._proc.pid
+    os.kill(child, signal.SIGSTOP)
+
+    def interrupt() -> None:
+        time.sleep(2.0)  # the pipe (1 MiB, ~6 KB a step) is full long before
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.5)
+        os.kill(child, signal.SIGCONT)
+
+    th = threading.Thread(target=interrupt)
+    th.start()
+    interrupted_at = None
+    k = 0
+    try:
+        while k < len(recs):
+            try:
+                lg.step_complete(k, recs[k])
+                k += 1
+            except KeyboardInterrupt:
+                assert interrupted_at is None
+                interrupted_at = k  # the master's retry: the same step again
+    finally:
+        os.kill(child, signal.SIGCONT)
+        th.join(10)
+    lg.finish(RunResult("ok", len(recs), stats={"transport": "refsim", "rejected": {}}))
+    assert interrupted_at is not None and 150 < interrupted_at < 400
+    assert (tmp_path / "b.mcap").read_bytes() == (tmp_path / "a.mcap").read_bytes()
+
+
+def test_an_interrupt_before_the_frame_is_written_leaves_the_step_to_the_retry(tmp_path, paper):
+    """An interrupt can land as the hand-over's write begins (a Python call checks for
+    signals on entry): the step must then not count as handed over, so the master's retry
+    sends it (it was lost: the count went up before the frame was recorded)."""
+    recs = _records(paper, 10)
+    _write(McapLogger, tmp_path / "a.mcap", paper, recs, steps=10)
+    lg = ProcessLogger(tmp_path / "b.mcap", flush_interval=None, chunk_size=16 * 1024)
+    lg.start(refsim_run_info(paper, design(paper), steps=10, run_id="same-run"))
+    for rec in recs[:5]:
+        lg.step_complete(rec.k, rec)
+    real_send = lg._send
+    calls = []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyboardInterrupt  # on entry, before anything is written
+        return real_send(*args, **kwargs)
+
+    lg._send = interrupted  # type: ignore[method-assign]
+    with pytest.raises(KeyboardInterrupt):
+        lg.step_complete(5, recs[5])
+    for rec in recs[5:]:  # the master's retry of 5, then the rest
+        lg.step_complete(rec.k, rec)
+    lg.finish(RunResult("ok", 10, stats={"transport": "refsim", "rejected": {}}))
+    assert (tmp_path / "b.mcap").read_bytes() == (tmp_path / "a.mcap").read_bytes()

@@ -30,6 +30,7 @@ values), ``RECD`` (pickle: StepRecord), ``FINI`` (pickle: RunResult). Back: ``OK
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import select
@@ -37,7 +38,8 @@ import signal
 import struct
 import subprocess
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
 from itertools import chain
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -46,6 +48,37 @@ import numpy as np
 
 from ..observers import RunInfo, RunResult, StepRecord
 from .mcaplog import LogError, McapLogger, _plain
+
+
+@contextlib.contextmanager
+def _held_signals() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM (their Python handlers: KeyboardInterrupt, the master's
+    Terminated) for the few operations of a hand-over, then deliver them: an interrupt then
+    lands between two steps' frames, never inside one. Main thread only (elsewhere no Python
+    signal handler runs)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list[int] = []
+
+    def hold(signum: int, frame: object) -> None:
+        got.append(signum)
+
+    old_int = old_term = None
+    try:
+        old_int = signal.signal(signal.SIGINT, hold)
+        old_term = signal.signal(signal.SIGTERM, hold)
+        yield
+    finally:
+        try:
+            if old_int is not None:
+                signal.signal(signal.SIGINT, old_int)
+        finally:
+            if old_term is not None:
+                signal.signal(signal.SIGTERM, old_term)
+        for signum in got:  # the caller's own handlers, now
+            signal.raise_signal(signum)
+
 
 __all__ = ["ProcessLogger", "child_main"]
 
@@ -158,19 +191,32 @@ class ProcessLogger:
 
     # -- pipe -----------------------------------------------------------------------------
     def _flush_unsent(self) -> None:
+        if not self._unsent:
+            return
+        with _held_signals():
+            self._write_unsent()
+
+    def _write_unsent(self) -> None:
+        # signals held (_held_signals): an interrupt raised between os.write returning a
+        # partial count and the store of the rest would lose track of the bytes written
+        # (a pipe write blocked by backpressure returns partly written when a signal comes)
         while self._unsent:
             n = os.write(self._to_child, self._unsent)
             self._unsent = self._unsent[n:]
 
-    def _send(self, frame: bytes | bytearray) -> None:
-        """Write a frame; an interrupt (Ctrl-C, SIGTERM) mid-way keeps the rest for later."""
-        self._flush_unsent()
-        self._unsent = memoryview(frame)
-        try:
-            self._flush_unsent()
-        except BrokenPipeError:
-            self._unsent = memoryview(b"")
-            raise self._died() from None
+    def _send(self, frame: bytes | bytearray, steps: int | None = None) -> None:
+        """Write a frame (and count ``steps`` handed over) with Ctrl-C / SIGTERM held until
+        it is all in the pipe; the interrupt is raised right after (:func:`_held_signals`)."""
+        with _held_signals():
+            self._write_unsent()
+            self._unsent = memoryview(frame)
+            if steps is not None:
+                self._steps = steps
+            try:
+                self._write_unsent()
+            except BrokenPipeError:
+                self._unsent = memoryview(b"")
+                raise self._died() from None
 
     def _died(self) -> LogError:
         code = self._proc.wait()
@@ -249,12 +295,11 @@ class ProcessLogger:
                 raise ValueError("not the first step's sizes")
             np.concatenate(vectors, out=self._values, casting="no")
         except (TypeError, ValueError):  # not float64 1-d arrays of the first step's sizes
-            self._steps = k + 1
-            self._send(_frame(b"RECD", pickle.dumps(rec, protocol=pickle.HIGHEST_PROTOCOL), k))
+            body = pickle.dumps(rec, protocol=pickle.HIGHEST_PROTOCOL)
+            self._send(_frame(b"RECD", body, k), steps=k + 1)
             return
         _HEADER.pack_into(self._frame, 0, b"STEP", len(self._frame) - _HEADER.size, k)
-        self._steps = k + 1
-        self._send(self._frame)
+        self._send(self._frame, steps=k + 1)
 
     def _layout(self, sizes: list[int]) -> None:
         self._lens = sizes
