@@ -87,6 +87,8 @@ __all__ = ["EXIT_ERROR", "EXIT_OK", "STEP_PATHS", "PeerProcess"]
 STEP_PATHS = ("direct", "worker")
 
 EXIT_OK = 0
+#: hosted agents listed one by one in the process's name and join line (more: a summary)
+_LISTED = 8
 EXIT_ERROR = 1
 
 # queue event tags (the join's: agents/peer/join.py)
@@ -204,7 +206,7 @@ class PeerProcess:
     @property
     def name(self) -> str:
         ids = self.agent_ids
-        if len(ids) > 8:  # a packed process: every log line would carry every id
+        if len(ids) > _LISTED:  # a packed process: every log line would carry every id
             return f"agent {ids[0]}..{ids[-1]} ({len(ids)} agents)"
         return "agent " + ",".join(str(i) for i in ids)
 
@@ -260,7 +262,7 @@ class PeerProcess:
         self._keep += joiner.watch()
         joiner.await_orchestrator(deadline)
         self._setup([self._fetch_config(joiner, i, deadline) for i in self.agent_ids])
-        if len(self._hosted) <= 8:
+        if len(self._hosted) <= _LISTED:
             links = ", ".join(self._links_text(h.cfg) for h in self._hosted)
         else:  # a packed process: the count, not every agent's links
             n = sum(len(h.cfg.in_links) for h in self._hosted)
